@@ -1,0 +1,14 @@
+//! semlaps-core: the native half of semlaps.
+//!
+//! Everything here is plain Rust with no Python in sight; `semlaps-py` wraps it.
+//! Modules follow the stages of the system:
+//! - [`camera`]: pinhole intrinsics and rigid camera poses, with validation;
+//! - [`synthetic`]: procedural indoor RGB-D scenes with exact ground truth;
+//! - [`io`]: file formats (binary PLY meshes).
+
+pub mod camera;
+pub mod error;
+pub mod io;
+pub mod synthetic;
+
+pub use error::{Error, Result};

@@ -1,0 +1,131 @@
+"""The `semlaps` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
+
+
+class CliError(Exception):
+    """An error to report as one line, without a traceback."""
+
+
+def _writable_dir(path: Path) -> Path:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CliError(f"cannot create output folder {path}: {e.strerror}") from e
+    probe = path / ".semlaps-write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise CliError(f"output folder {path} is not writable: {e.strerror}") from e
+    return path
+
+
+def _add_synth_args(p: argparse.ArgumentParser, frames: int, width: int, height: int) -> None:
+    p.add_argument("--seed", type=int, default=0, help="scene seed; the same seed gives the same bytes (default 0)")
+    p.add_argument("--frames", type=int, default=frames, help=f"number of frames (default {frames})")
+    p.add_argument("--width", type=int, default=width, help=f"image width in pixels (default {width})")
+    p.add_argument("--height", type=int, default=height, help=f"image height in pixels (default {height})")
+    p.add_argument("--sensor", choices=SENSORS, default="kinect", help="depth sensor model (default kinect)")
+    p.add_argument("--kind", choices=ROOM_KINDS, default=None, help="room kind (default: chosen by the seed)")
+    p.add_argument("--no-ceiling", action="store_true", help="leave the ceiling out")
+
+
+def _synthesise(args: argparse.Namespace, out: Path) -> SyntheticSequence:
+    try:
+        seq = SyntheticSequence(
+            seed=args.seed,
+            frames=args.frames,
+            width=args.width,
+            height=args.height,
+            sensor=args.sensor,
+            kind=args.kind,
+            ceiling=not args.no_ceiling,
+        )
+    except ValueError as e:
+        raise CliError(str(e)) from e
+    _writable_dir(out)
+    start = time.perf_counter()
+    with tqdm(total=len(seq), desc=f"rendering {seq.scene.kind} (seed {seq.seed})", unit="frame") as bar:
+        seq.write_scannet(out, progress=bar.update)
+    took = time.perf_counter() - start
+    print(f"wrote {len(seq)} frames ({args.width}x{args.height}, {args.sensor} depth) in {took:.1f} s to {out}")
+    return seq
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    seq = _synthesise(args, Path(args.out))
+    print(f"ground-truth mesh: {Path(args.out) / seq.gt_mesh_name()}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    seq = _synthesise(args, out)
+    print()
+    print(f"Demo scene: a {seq.scene.kind} of {seq.scene.size[0]:.1f} x {seq.scene.size[1]:.1f} m "
+          f"with {len(seq.scene.objects())} objects.")
+    print("The mapping stages are not wired into the demo yet; look at what was generated:")
+    print(f"  frames (ScanNet layout): {out}/color, depth, pose, label-nyu40")
+    print(f"  ground-truth mesh:       {out / seq.gt_mesh_name()}  (open it in MeshLab)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="semlaps",
+        description="Real-time semantic mapping for RGB-D cameras. Each command has its own --help.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "demo",
+        help="generate the built-in demo scene and run what the pipeline has",
+        description="Generates a synthetic room (seed 0), renders a short walk through it and writes "
+        "the frames and the ground-truth mesh.",
+    )
+    _add_synth_args(p, frames=60, width=320, height=240)
+    p.add_argument("--out", default="semlaps-demo", help="output folder (default ./semlaps-demo)")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser(
+        "synth",
+        help="generate a synthetic RGB-D sequence with exact ground truth",
+        description="Renders a procedural furnished room along a walking camera path and writes it in "
+        "ScanNet's export layout: color/{i}.jpg, depth/{i}.png (uint16 mm), pose/{i}.txt, "
+        "intrinsic/, label-nyu40/{i}.png, instance/{i}.png, plus the ground-truth mesh "
+        "(*_vh_clean_2.labels.ply) and meta.json.",
+    )
+    _add_synth_args(p, frames=300, width=640, height=480)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except CliError as e:
+        print(f"semlaps: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("semlaps: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
