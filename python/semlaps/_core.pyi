@@ -1,13 +1,17 @@
 """Type stubs of the native module (crates/semlaps-py); CI checks them with mypy.stubtest."""
 
 from os import PathLike
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 from numpy.typing import NDArray
+from typing_extensions import disjoint_base
+
+__all__ = ["SyntheticScene", "__version__", "apply_depth_noise"]
 
 __version__: str
 
+@final
 class SyntheticScene:
     """A procedural furnished room with exact ground truth, fully determined by its seed."""
 

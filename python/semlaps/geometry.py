@@ -21,8 +21,7 @@ def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
     err = np.abs(r.T @ r - np.eye(3)).max()
     if err > 1e-4 or np.linalg.det(r) < 0:
         raise ValueError(
-            f"{where}: pose is not rigid (rotation deviates from orthonormal by {err:.1e}, "
-            f"det {np.linalg.det(r):.4f})"
+            f"{where}: pose is not rigid (rotation deviates from orthonormal by {err:.1e}, det {np.linalg.det(r):.4f})"
         )
     return m
 

@@ -27,9 +27,7 @@ JPEG_QUALITY = 95
 def scannet_like_intrinsics(width: int, height: int) -> np.ndarray:
     """ScanNet's depth-camera intrinsics (640x480) scaled to `width` x `height`."""
     sx, sy = width / 640.0, height / 480.0
-    return np.array(
-        [[577.87 * sx, 0.0, 320.0 * sx - 0.5], [0.0, 577.87 * sy, 240.0 * sy - 0.5], [0.0, 0.0, 1.0]]
-    )
+    return np.array([[577.87 * sx, 0.0, 320.0 * sx - 0.5], [0.0, 577.87 * sy, 240.0 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)

@@ -100,8 +100,7 @@ def read_depth(path: Path, units_per_metre: float) -> np.ndarray:
     arr = np.asarray(im)
     if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32):
         raise DatasetError(
-            f"{path}: depth must be a single-channel 16-bit image, got mode {im.mode} "
-            f"({arr.dtype}, shape {arr.shape})"
+            f"{path}: depth must be a single-channel 16-bit image, got mode {im.mode} ({arr.dtype}, shape {arr.shape})"
         )
     if arr.dtype == np.int32 and (arr.min() < 0 or arr.max() > 65535):
         raise DatasetError(f"{path}: depth values outside the 16-bit range")
@@ -141,9 +140,7 @@ def load_intrinsics(m: np.ndarray, where: str) -> np.ndarray:
         raise DatasetError(str(e)) from e
 
 
-def fit_to_depth(
-    color: np.ndarray, depth_shape: tuple[int, int], where: str, tolerance: float = 0.02
-) -> np.ndarray:
+def fit_to_depth(color: np.ndarray, depth_shape: tuple[int, int], where: str, tolerance: float = 0.02) -> np.ndarray:
     """Resizes colour to the depth resolution when the sizes differ but the aspect
     ratios agree within `tolerance`; refuses sizes that cannot be reconciled."""
     h, w = depth_shape

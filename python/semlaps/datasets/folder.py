@@ -36,7 +36,9 @@ class FolderDataset:
         self.name = self.root.name
         images_dir = require(self.root / "images", "folder 'images/'")
         depth_dir = require(self.root / "depth", "folder 'depth/'")
-        self.intrinsics = load_intrinsics(read_matrix(self.root / "K.txt", "intrinsics K.txt"), str(self.root / "K.txt"))
+        self.intrinsics = load_intrinsics(
+            read_matrix(self.root / "K.txt", "intrinsics K.txt"), str(self.root / "K.txt")
+        )
         images = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
         depths = sorted(p for p in depth_dir.iterdir() if p.suffix.lower() == ".png")
         if not depths:

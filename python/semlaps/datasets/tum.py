@@ -101,9 +101,7 @@ class TUMDataset:
             pose = load_pose(m, f"{self.root / 'groundtruth.txt'} at t={gt_t[pi]}")
             self._frames.append((t, self.root / rgb[ci][1], self.root / row[1], pose))
         if not self._frames:
-            raise DatasetError(
-                f"{self.root}: no depth image has a colour image and a pose within {tolerance} s"
-            )
+            raise DatasetError(f"{self.root}: no depth image has a colour image and a pose within {tolerance} s")
         if unmatched:
             warnings.warn(
                 f"{self.root}: {unmatched} depth image(s) had no colour image or pose within "

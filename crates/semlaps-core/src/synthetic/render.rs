@@ -124,8 +124,30 @@ fn raster_strip(tris: &[ScreenTri], width: usize, row0: usize, inv_z: &mut [f64]
         let inv_area = 1.0 / area;
         for y in ys..=(ye as usize) {
             let py = y as f64;
+            // The row crosses the triangle in [xl, xr]: visit only those pixels.
+            let (mut xl, mut xr) = (f64::MAX, f64::MIN);
+            for (p, q) in [(a, b), (b, c), (c, a)] {
+                if (p[1] - py) * (q[1] - py) <= 0.0 {
+                    if (q[1] - p[1]).abs() < 1e-12 {
+                        xl = xl.min(p[0].min(q[0]));
+                        xr = xr.max(p[0].max(q[0]));
+                    } else {
+                        let x = p[0] + (py - p[1]) / (q[1] - p[1]) * (q[0] - p[0]);
+                        xl = xl.min(x);
+                        xr = xr.max(x);
+                    }
+                }
+            }
+            if xr < xl {
+                continue;
+            }
+            let x0 = ((xl - 1e-7).ceil().max(0.0) as usize).max(xmin);
+            let x1 = ((xr + 1e-7).floor().min(xmax as f64)).max(-1.0);
+            if x1 < x0 as f64 {
+                continue;
+            }
             let row = (y - row0) * width;
-            for x in xmin..=xmax {
+            for x in x0..=(x1 as usize) {
                 let px = x as f64;
                 // Barycentric weights; both windings accepted (no back-face culling).
                 let w0 = ((b[0] - px) * (c[1] - py) - (b[1] - py) * (c[0] - px)) * inv_area;

@@ -87,7 +87,8 @@ impl Material {
                 let warp = 3.0 * fbm(q * 0.5, seed) as f64;
                 let band = ((along * 2.0 + warp) * std::f64::consts::PI).sin() * 0.5 + 0.5;
                 let grain = 0.9 + 0.2 * value_noise(q * 8.0, seed ^ 7);
-                scale(mix(self.base, self.alt, (band as f32).powf(3.0)), grain)
+                let b = band as f32;
+                scale(mix(self.base, self.alt, b * b * b), grain)
             }
             Pattern::Fabric => {
                 let weave = ((q.x * 40.0).sin() * (q.y * 40.0).sin() * (q.z * 40.0).cos()) as f32;
@@ -151,7 +152,12 @@ impl Light {
 
 /// sRGB-ish 8-bit colour of a shaded albedo.
 pub fn to_rgb8(albedo: [f32; 3], brightness: f32) -> [u8; 3] {
-    let f = |c: f32| ((c * brightness).clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0 + 0.5) as u8;
+    // Gamma through a table: powf per channel and pixel dominated rendering time.
+    const STEPS: usize = 4096;
+    static GAMMA: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    let table = GAMMA
+        .get_or_init(|| (0..=STEPS).map(|i| ((i as f32 / STEPS as f32).powf(1.0 / 2.2) * 255.0 + 0.5) as u8).collect());
+    let f = |c: f32| table[((c * brightness).clamp(0.0, 1.0) * STEPS as f32 + 0.5) as usize];
     [f(albedo[0]), f(albedo[1]), f(albedo[2])]
 }
 

@@ -1,0 +1,52 @@
+"""The command line, run as a user would."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+
+from semlaps.datasets import open_dataset
+
+
+def semlaps(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "semlaps.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_help_lists_the_commands():
+    r = semlaps("--help")
+    assert r.returncode == 0
+    assert "demo" in r.stdout and "synth" in r.stdout
+    r = semlaps("synth", "--help")
+    assert r.returncode == 0 and "--seed" in r.stdout and "ScanNet" in r.stdout
+
+
+def test_synth_writes_a_readable_scannet_sequence(tmp_path):
+    out = tmp_path / "scene"
+    r = semlaps("synth", "--seed", "3", "--frames", "4", "--width", "96", "--height", "72", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "wrote 4 frames" in r.stdout
+    ds = open_dataset(out)
+    assert len(ds) == 4
+    assert (ds[3].depth > 0).mean() > 0.8
+    assert any(out.glob("*_vh_clean_2.labels.ply"))
+    assert np.isfinite(ds[0].pose).all()
+
+
+def test_unwritable_output_is_one_clear_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    r = semlaps("synth", "--frames", "2", "--out", str(blocker / "sub"))
+    assert r.returncode == 1
+    assert r.stderr.startswith("semlaps: error: cannot create output folder")
+    assert "Traceback" not in r.stderr
+    r = semlaps("synth", "--frames", "0", "--out", str(tmp_path / "x"))
+    assert r.returncode == 1 and "at least one frame" in r.stderr
+
+
+def test_demo_runs(tmp_path):
+    r = semlaps("demo", "--frames", "3", "--out", str(tmp_path / "demo"))
+    assert r.returncode == 0, r.stderr
+    assert "ground-truth mesh" in r.stdout
+    assert (tmp_path / "demo" / "meta.json").is_file()
