@@ -10,6 +10,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 source .venv/bin/activate
+# Pinned, tested versions of every Python dependency.
+export PIP_CONSTRAINT="$PWD/constraints.txt"
 python -m pip install -q --disable-pip-version-check "maturin>=1.7,<2"
 
 echo "== build and install (maturin develop, with the test extra)"
