@@ -73,8 +73,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     seq = _synthesise(args, out)
     print()
     print(
-        f"Demo scene: a {seq.scene.kind} of {seq.scene.size[0]:.1f} x {seq.scene.size[1]:.1f} m "
-        f"with {len(seq.scene.objects())} objects."
+        f"Demo scene: {seq.scene.kind}, {seq.scene.size[0]:.1f} x {seq.scene.size[1]:.1f} m, "
+        f"{len(seq.scene.objects())} objects."
     )
     print("The mapping stages are not wired into the demo yet; look at what was generated:")
     print(f"  frames (ScanNet layout): {out}/color, depth, pose, label-nyu40")
