@@ -6,7 +6,7 @@ from typing import Any, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SyntheticScene", "__version__", "apply_depth_noise"]
+__all__ = ["SyntheticScene", "VoxelMap", "__version__", "apply_depth_noise"]
 
 __version__: str
 
@@ -28,6 +28,36 @@ class SyntheticScene:
     ) -> dict[str, NDArray[Any]]: ...
     def gt_mesh(self, max_edge: float = 0.02) -> dict[str, NDArray[Any]]: ...
     def write_gt_mesh(self, path: str | PathLike[str], max_edge: float = 0.02) -> None: ...
+
+@final
+class VoxelMap:
+    """A hashed voxel-block TSDF map with colour (8x8x8-voxel blocks allocated on demand)."""
+
+    def __new__(
+        cls,
+        voxel_size: float = 0.02,
+        truncation_voxels: float = 4.0,
+        max_weight: float = 100.0,
+        min_depth: float = 0.1,
+        max_depth: float = 8.0,
+        max_blocks: int = 400_000,
+    ) -> VoxelMap: ...
+    @property
+    def voxel_size(self) -> float: ...
+    @property
+    def truncation(self) -> float: ...
+    @property
+    def block_count(self) -> int: ...
+    @property
+    def frame_count(self) -> int: ...
+    def integrate(
+        self,
+        depth: NDArray[np.float32],
+        intrinsics: NDArray[np.float64],
+        pose: NDArray[np.float64],
+        color: NDArray[np.uint8] | None = None,
+    ) -> dict[str, Any]: ...
+    def surface(self, min_weight: float = 1.0, since: int = 0) -> dict[str, NDArray[Any]]: ...
 
 def apply_depth_noise(
     depth: NDArray[np.float32], incidence: NDArray[np.float32], sensor: str, seed: int = 0, frame: int = 0

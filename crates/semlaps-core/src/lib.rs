@@ -9,6 +9,7 @@
 pub mod camera;
 pub mod error;
 pub mod io;
+pub mod map;
 pub mod synthetic;
 
 pub use error::{Error, Result};

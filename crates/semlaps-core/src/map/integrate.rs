@@ -1,0 +1,247 @@
+//! Projective TSDF integration of one depth frame.
+
+use rayon::prelude::*;
+use rustc_hash::FxHashSet;
+
+use super::{voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
+use crate::camera::{Intrinsics, Pose};
+use crate::{Error, Result};
+
+/// What one integration changed.
+#[derive(Clone, Debug, Default)]
+pub struct Update {
+    /// The frame number (1-based) this update was.
+    pub frame: u64,
+    /// Blocks whose voxels changed, newly allocated ones included.
+    pub blocks: Vec<BlockKey>,
+    /// How many of them were allocated by this frame.
+    pub allocated: usize,
+}
+
+/// Pixels sampled when looking for the blocks a frame touches (every 2nd row and column:
+/// at 8 m two pixels of a 640-wide image span 3 cm, far less than a 16 cm block).
+const TOUCH_STRIDE: usize = 2;
+
+impl VoxelMap {
+    /// Fuses `depth` (metres, row-major, 0 = invalid) and optional `color` (RGB bytes, same
+    /// size) seen with intrinsics `k` from camera-to-world `pose`. On error the map is unchanged.
+    pub fn integrate(&mut self, depth: &[f32], color: Option<&[u8]>, k: &Intrinsics, pose: &Pose) -> Result<Update> {
+        k.validate()?;
+        let (w, h) = (k.width, k.height);
+        if depth.len() != w * h {
+            return Err(Error::invalid(format!("depth has {} values, expected {w}x{h}", depth.len())));
+        }
+        if let Some(c) = color {
+            if c.len() != 3 * w * h {
+                return Err(Error::invalid(format!("colour has {} values, expected {w}x{h}x3", c.len())));
+            }
+        }
+        let (dmin, dmax) = (self.config.min_depth, self.config.max_depth);
+        let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
+        if !depth.iter().any(|&d| valid(d)) {
+            return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
+        }
+
+        // 1. Blocks the truncation band touches, gathered per row band in parallel.
+        let touched = self.touched_blocks(depth, k, pose, &valid);
+        let new: Vec<BlockKey> = touched.iter().filter(|key| !self.index.contains_key(*key)).copied().collect();
+        if self.blocks.len() + new.len() > self.config.max_blocks {
+            return Err(Error::invalid(format!(
+                "integrating this frame needs {} blocks, over the map's limit of {} (max_blocks)",
+                self.blocks.len() + new.len(),
+                self.config.max_blocks
+            )));
+        }
+        for key in &new {
+            self.index.insert(*key, self.blocks.len() as u32);
+            self.keys.push(*key);
+            self.blocks.push(Block::new());
+        }
+        let mut selected = vec![false; self.blocks.len()];
+        for key in &touched {
+            selected[self.index[key] as usize] = true;
+        }
+
+        // 2. Update the voxels of those blocks, in parallel over blocks.
+        self.frames += 1;
+        let frame = self.frames;
+        let cfg = &self.config;
+        let (trunc, vs) = (cfg.truncation(), cfg.voxel_size);
+        let world_to_cam = pose.inverse();
+        let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
+        let tr = world_to_cam.translation.vector.cast::<f32>();
+        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+        let max_weight = cfg.max_weight;
+        let keys = &self.keys;
+        let changed: Vec<BlockKey> = self
+            .blocks
+            .par_iter_mut()
+            .enumerate()
+            .filter(|(i, _)| selected[*i])
+            .filter_map(|(i, block)| {
+                let key = keys[i];
+                let origin = [key[0] as f32, key[1] as f32, key[2] as f32].map(|c| c * BLOCK_SIDE as f32);
+                let mut any = false;
+                for z in 0..BLOCK_SIDE {
+                    for y in 0..BLOCK_SIDE {
+                        for x in 0..BLOCK_SIDE {
+                            let p = nalgebra::Vector3::new(
+                                (origin[0] + x as f32 + 0.5) * vs,
+                                (origin[1] + y as f32 + 0.5) * vs,
+                                (origin[2] + z as f32 + 0.5) * vs,
+                            );
+                            let c = rot * p + tr;
+                            if c.z <= 1e-6 {
+                                continue;
+                            }
+                            let u = (fx * c.x / c.z + cx).round();
+                            let v = (fy * c.y / c.z + cy).round();
+                            if u < 0.0 || v < 0.0 || u >= w as f32 || v >= h as f32 {
+                                continue;
+                            }
+                            let pix = v as usize * w + u as usize;
+                            let d = depth[pix];
+                            if !valid(d) {
+                                continue;
+                            }
+                            let sdf = d - c.z;
+                            if sdf < -trunc {
+                                continue; // behind the surface: unknown
+                            }
+                            let vi = voxel_index(x, y, z);
+                            let tsdf = (sdf / trunc).min(1.0);
+                            let w_old = block.weight[vi];
+                            let w_new = (w_old + 1.0).min(max_weight);
+                            block.tsdf[vi] = (block.tsdf[vi] * w_old + tsdf) / (w_old + 1.0);
+                            if let Some(col) = color {
+                                if sdf < trunc {
+                                    let rgb = &col[3 * pix..3 * pix + 3];
+                                    for ch in 0..3 {
+                                        let old = block.color[vi][ch];
+                                        block.color[vi][ch] = (old * w_old + rgb[ch] as f32) / (w_old + 1.0);
+                                    }
+                                }
+                            }
+                            block.weight[vi] = w_new;
+                            any = true;
+                        }
+                    }
+                }
+                if any {
+                    block.updated = frame;
+                    Some(key)
+                } else {
+                    None
+                }
+            })
+            .collect();
+        Ok(Update { frame, blocks: changed, allocated: new.len() })
+    }
+
+    fn touched_blocks(
+        &self,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &Pose,
+        valid: &(dyn Fn(f32) -> bool + Sync),
+    ) -> Vec<BlockKey> {
+        let (w, h) = (k.width, k.height);
+        let trunc = self.config.truncation() as f64;
+        let block_size = self.config.voxel_size as f64 * BLOCK_SIDE as f64;
+        // Samples along each ray through the band, at most half a block apart.
+        let steps = ((2.0 * trunc / (0.5 * block_size)).ceil() as usize).max(2);
+        let rows: Vec<usize> = (0..h).step_by(TOUCH_STRIDE).collect();
+        let sets: Vec<FxHashSet<BlockKey>> = rows
+            .par_chunks(8)
+            .map(|chunk| {
+                let mut set = FxHashSet::default();
+                for &y in chunk {
+                    let mut last = [i32::MIN; 3];
+                    for x in (0..w).step_by(TOUCH_STRIDE) {
+                        let d = depth[y * w + x];
+                        if !valid(d) {
+                            continue;
+                        }
+                        let ray = k.ray(x as f64, y as f64);
+                        for s in 0..=steps {
+                            let t = d as f64 - trunc + 2.0 * trunc * s as f64 / steps as f64;
+                            if t <= 0.0 {
+                                continue;
+                            }
+                            let p = pose * nalgebra::Point3::from(ray * t);
+                            let key = [
+                                (p.x / block_size).floor() as i32,
+                                (p.y / block_size).floor() as i32,
+                                (p.z / block_size).floor() as i32,
+                            ];
+                            if key != last {
+                                set.insert(key);
+                                last = key;
+                            }
+                        }
+                    }
+                }
+                set
+            })
+            .collect();
+        let mut all: FxHashSet<BlockKey> = FxHashSet::default();
+        for s in sets {
+            all.extend(s);
+        }
+        let mut out: Vec<BlockKey> = all.into_iter().collect();
+        out.sort_unstable(); // deterministic allocation order
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::MapConfig;
+    use nalgebra::{Isometry3, Vector3};
+
+    /// A camera at the origin looking along +z at a wall z = 1 m.
+    fn wall_frame(k: &Intrinsics) -> Vec<f32> {
+        vec![1.0; k.width * k.height]
+    }
+
+    #[test]
+    fn fronto_parallel_wall_gives_exact_tsdf() {
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let up = map.integrate(&wall_frame(&k), None, &k, &Isometry3::identity()).unwrap();
+        assert!(!up.blocks.is_empty() && up.allocated == up.blocks.len());
+        let vs = 0.02f32;
+        let trunc = 0.08f32;
+        // Voxel column on the optical axis: centres at z = (i + 0.5) * vs.
+        let mut checked = 0;
+        for iz in 40..60 {
+            let z = (iz as f32 + 0.5) * vs;
+            if let Some((tsdf, weight)) = map.voxel([0, 0, iz]) {
+                let sdf = 1.0 - z;
+                if sdf >= -trunc && weight > 0.0 {
+                    assert!((tsdf - (sdf / trunc).min(1.0)).abs() < 1e-5, "z={z}: {tsdf}");
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked >= 8, "{checked}");
+        // Behind the wall, beyond the truncation band, nothing is known.
+        assert!(map.voxel([0, 0, 56]).is_none_or(|(_, w)| w == 0.0));
+    }
+
+    #[test]
+    fn bad_frames_leave_the_map_unchanged() {
+        let k = Intrinsics::scannet_like(40, 30);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let pose = Isometry3::translation(0.0, 0.0, 0.0);
+        assert!(map.integrate(&vec![0.0; 1200], None, &k, &pose).unwrap_err().to_string().contains("no valid pixel"));
+        assert!(map.integrate(&[1.0; 10], None, &k, &pose).is_err());
+        assert!(map.integrate(&wall_frame(&k), Some(&[0; 5]), &k, &pose).is_err());
+        let tiny = MapConfig { max_blocks: 3, ..MapConfig::default() };
+        let mut small = VoxelMap::new(tiny).unwrap();
+        assert!(small.integrate(&wall_frame(&k), None, &k, &pose).unwrap_err().to_string().contains("max_blocks"));
+        assert_eq!((map.block_count(), map.frame_count(), small.block_count()), (0, 0, 0));
+        let _ = Vector3::<f64>::zeros();
+    }
+}

@@ -1,0 +1,157 @@
+//! The dense map: a hashed grid of 8x8x8-voxel blocks holding a truncated signed
+//! distance field (TSDF), integration weights and colour, allocated where depth is seen.
+//!
+//! - [`VoxelMap::integrate`] fuses a depth (+ colour) frame projectively, in parallel
+//!   over the blocks the frame's truncation band touches, and reports which blocks changed;
+//! - [`VoxelMap::surface`] lists the voxels at the zero crossing with normals from the
+//!   TSDF gradient (across block borders), optionally only those changed since a frame.
+
+mod integrate;
+mod surface;
+
+use rustc_hash::FxHashMap;
+
+pub use integrate::Update;
+pub use surface::Surface;
+
+use crate::{Error, Result};
+
+/// Voxels along each side of a block.
+pub const BLOCK_SIDE: usize = 8;
+pub const BLOCK_VOXELS: usize = BLOCK_SIDE * BLOCK_SIDE * BLOCK_SIDE;
+
+/// Integer coordinates of a block: block (i, j, k) spans voxels 8i..8i+7 etc.
+pub type BlockKey = [i32; 3];
+
+#[derive(Clone, Debug)]
+pub struct MapConfig {
+    /// Edge of a voxel in metres.
+    pub voxel_size: f32,
+    /// Truncation distance in voxels.
+    pub truncation_voxels: f32,
+    /// Integration weights stop growing here, so the map can still follow changes.
+    pub max_weight: f32,
+    /// Depth outside [min_depth, max_depth] metres is ignored.
+    pub min_depth: f32,
+    pub max_depth: f32,
+    /// Allocating more blocks than this is refused (memory bound).
+    pub max_blocks: usize,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        MapConfig {
+            voxel_size: 0.02,
+            truncation_voxels: 4.0,
+            max_weight: 100.0,
+            min_depth: 0.1,
+            max_depth: 8.0,
+            max_blocks: 400_000,
+        }
+    }
+}
+
+impl MapConfig {
+    pub fn truncation(&self) -> f32 {
+        self.voxel_size * self.truncation_voxels
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let positive = |v: f32| v.is_finite() && v > 0.0;
+        if !(positive(self.voxel_size) && self.voxel_size >= 1e-3) {
+            return Err(Error::invalid(format!("voxel_size must be at least 0.001 m, got {}", self.voxel_size)));
+        }
+        if !(positive(self.truncation_voxels) && self.truncation_voxels >= 1.0) {
+            return Err(Error::invalid(format!("truncation must be at least 1 voxel, got {}", self.truncation_voxels)));
+        }
+        if !(positive(self.max_weight) && self.max_weight >= 1.0) {
+            return Err(Error::invalid(format!("max_weight must be at least 1, got {}", self.max_weight)));
+        }
+        if !(self.min_depth.is_finite() && self.min_depth >= 0.0 && self.max_depth > self.min_depth) {
+            return Err(Error::invalid(format!(
+                "depth range must satisfy 0 <= min_depth < max_depth, got [{}, {}]",
+                self.min_depth, self.max_depth
+            )));
+        }
+        if self.max_blocks == 0 {
+            return Err(Error::invalid("max_blocks must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// One block's voxels, indexed x fastest: i = x + 8 (y + 8 z).
+#[derive(Clone)]
+pub struct Block {
+    /// Signed distance divided by the truncation distance, in [-1, 1].
+    pub tsdf: [f32; BLOCK_VOXELS],
+    pub weight: [f32; BLOCK_VOXELS],
+    /// Running mean colour, 0..255 per channel.
+    pub color: [[f32; 3]; BLOCK_VOXELS],
+    /// The last frame (1-based) that changed this block.
+    pub updated: u64,
+}
+
+impl Block {
+    fn new() -> Box<Block> {
+        Box::new(Block {
+            tsdf: [1.0; BLOCK_VOXELS],
+            weight: [0.0; BLOCK_VOXELS],
+            color: [[0.0; 3]; BLOCK_VOXELS],
+            updated: 0,
+        })
+    }
+}
+
+#[inline]
+pub fn voxel_index(x: usize, y: usize, z: usize) -> usize {
+    x + BLOCK_SIDE * (y + BLOCK_SIDE * z)
+}
+
+pub struct VoxelMap {
+    config: MapConfig,
+    index: FxHashMap<BlockKey, u32>,
+    keys: Vec<BlockKey>,
+    blocks: Vec<Box<Block>>,
+    frames: u64,
+}
+
+impl VoxelMap {
+    pub fn new(config: MapConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(VoxelMap { config, index: FxHashMap::default(), keys: Vec::new(), blocks: Vec::new(), frames: 0 })
+    }
+
+    pub fn config(&self) -> &MapConfig {
+        &self.config
+    }
+
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Frames integrated so far.
+    pub fn frame_count(&self) -> u64 {
+        self.frames
+    }
+
+    pub fn block(&self, key: &BlockKey) -> Option<&Block> {
+        self.index.get(key).map(|&i| &*self.blocks[i as usize])
+    }
+
+    /// (tsdf, weight) of the voxel with global integer coordinates `v`, if allocated.
+    pub fn voxel(&self, v: [i64; 3]) -> Option<(f32, f32)> {
+        let s = BLOCK_SIDE as i64;
+        let key = [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32];
+        let b = self.block(&key)?;
+        let i = voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize);
+        Some((b.tsdf[i], b.weight[i]))
+    }
+
+    /// Centre of the voxel with global integer coordinates `v`.
+    #[inline]
+    pub fn voxel_center(&self, v: [i64; 3]) -> [f32; 3] {
+        let s = self.config.voxel_size;
+        [(v[0] as f32 + 0.5) * s, (v[1] as f32 + 0.5) * s, (v[2] as f32 + 0.5) * s]
+    }
+}

@@ -1,0 +1,122 @@
+//! Surface voxels: at every sign change of the TSDF between face neighbours, the voxel
+//! of the pair closer to zero (both on a tie). Testing the crossing rather than
+//! |sdf| < half a voxel keeps the surface closed where the projective distance
+//! overestimates the true one (surfaces seen at a slant). Normals come from the TSDF
+//! gradient (central differences, reaching into neighbouring blocks).
+
+use rayon::prelude::*;
+
+use super::{voxel_index, VoxelMap, BLOCK_SIDE};
+
+/// A real crossing lies within a couple of voxels; beyond half the truncation a sign
+/// change is an artefact (thin structures, noise).
+const MAX_SURFACE_TSDF: f32 = 0.5;
+
+/// Surface voxels as flat arrays, one entry per voxel.
+#[derive(Clone, Debug, Default)]
+pub struct Surface {
+    /// Global integer voxel coordinates.
+    pub voxels: Vec<[i64; 3]>,
+    /// Voxel centres (metres).
+    pub centers: Vec<[f32; 3]>,
+    /// Unit normals pointing out of the surface (towards free space).
+    pub normals: Vec<[f32; 3]>,
+    /// Signed distance (metres) of the centre to the surface.
+    pub sdf: Vec<f32>,
+    pub colors: Vec<[u8; 3]>,
+    pub weights: Vec<f32>,
+}
+
+impl VoxelMap {
+    /// Surface voxels with at least `min_weight`, in blocks changed after frame `since`
+    /// (0 = all). Ordered by block key, then voxel index: deterministic.
+    pub fn surface(&self, min_weight: f32, since: u64) -> Surface {
+        let mut order: Vec<usize> = (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > since).collect();
+        order.sort_unstable_by_key(|&i| self.keys[i]);
+        let trunc = self.config.truncation();
+        let parts: Vec<Surface> = order
+            .par_iter()
+            .map(|&bi| {
+                let mut out = Surface::default();
+                let (key, block) = (self.keys[bi], &self.blocks[bi]);
+                let s = BLOCK_SIDE as i64;
+                for z in 0..BLOCK_SIDE {
+                    for y in 0..BLOCK_SIDE {
+                        for x in 0..BLOCK_SIDE {
+                            let i = voxel_index(x, y, z);
+                            let t = block.tsdf[i];
+                            if block.weight[i] < min_weight || t.abs() >= MAX_SURFACE_TSDF {
+                                continue;
+                            }
+                            let v = [
+                                key[0] as i64 * s + x as i64,
+                                key[1] as i64 * s + y as i64,
+                                key[2] as i64 * s + z as i64,
+                            ];
+                            if !self.at_crossing(v, t, min_weight) {
+                                continue;
+                            }
+                            let Some(n) = self.gradient(v, t, min_weight) else { continue };
+                            let c = block.color[i];
+                            out.voxels.push(v);
+                            out.centers.push(self.voxel_center(v));
+                            out.normals.push(n);
+                            out.sdf.push(t * trunc);
+                            out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
+                            out.weights.push(block.weight[i]);
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        let mut all = Surface::default();
+        for p in parts {
+            all.voxels.extend(p.voxels);
+            all.centers.extend(p.centers);
+            all.normals.extend(p.normals);
+            all.sdf.extend(p.sdf);
+            all.colors.extend(p.colors);
+            all.weights.extend(p.weights);
+        }
+        all
+    }
+
+    /// Whether a face neighbour of voxel `v` (value `t`) has the other sign and is no
+    /// closer to zero.
+    fn at_crossing(&self, v: [i64; 3], t: f32, min_weight: f32) -> bool {
+        for axis in 0..3 {
+            for step in [-1, 1] {
+                let mut n = v;
+                n[axis] += step;
+                if let Some((tn, wn)) = self.voxel(n) {
+                    if wn >= min_weight && (tn < 0.0) != (t < 0.0) && t.abs() <= tn.abs() {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// Normalised TSDF gradient at voxel `v` (whose value is `t`): central differences
+    /// where both neighbours are observed, one-sided where only one is.
+    fn gradient(&self, v: [i64; 3], t: f32, min_weight: f32) -> Option<[f32; 3]> {
+        let mut g = [0.0f32; 3];
+        for (axis, gi) in g.iter_mut().enumerate() {
+            let mut lo = v;
+            let mut hi = v;
+            lo[axis] -= 1;
+            hi[axis] += 1;
+            let known = |p: [i64; 3]| self.voxel(p).filter(|&(_, w)| w >= min_weight).map(|(tsdf, _)| tsdf);
+            *gi = match (known(lo), known(hi)) {
+                (Some(a), Some(b)) => (b - a) / 2.0,
+                (Some(a), None) => t - a,
+                (None, Some(b)) => b - t,
+                (None, None) => return None,
+            };
+        }
+        let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        (n > 1e-6).then(|| [g[0] / n, g[1] / n, g[2] / n])
+    }
+}
