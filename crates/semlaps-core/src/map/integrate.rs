@@ -116,9 +116,8 @@ impl VoxelMap {
                             if let Some(col) = color {
                                 if sdf < trunc {
                                     let rgb = &col[3 * pix..3 * pix + 3];
-                                    for ch in 0..3 {
-                                        let old = block.color[vi][ch];
-                                        block.color[vi][ch] = (old * w_old + rgb[ch] as f32) / (w_old + 1.0);
+                                    for (acc, &c) in block.color[vi].iter_mut().zip(rgb) {
+                                        *acc = (*acc * w_old + c as f32) / (w_old + 1.0);
                                     }
                                 }
                             }
