@@ -68,3 +68,22 @@ def rotation_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
     q[k] = (r[k, i] + r[i, k]) / s
     w = (r[k, j] - r[j, k]) / s
     return (q[0], q[1], q[2], w)
+
+
+def visible_vertices(vertices: np.ndarray, frames: list, tolerance: float = 0.005) -> np.ndarray:
+    """Mask of the vertices that some frame sees: they project inside the image with a
+    measured depth within `tolerance` of their own (frames: (depth, intrinsics, pose))."""
+    seen = np.zeros(len(vertices), bool)
+    homo = np.hstack([vertices.astype(np.float64), np.ones((len(vertices), 1))])
+    for depth, k, pose in frames:
+        cam = (homo @ np.linalg.inv(pose).T)[:, :3]
+        z = cam[:, 2]
+        ok = z > 0.05
+        u = np.round(k[0, 0] * cam[:, 0] / np.where(ok, z, 1) + k[0, 2]).astype(np.int64)
+        v = np.round(k[1, 1] * cam[:, 1] / np.where(ok, z, 1) + k[1, 2]).astype(np.int64)
+        h, w = depth.shape
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(len(vertices))
+        d[ok] = depth[v[ok], u[ok]]
+        seen |= ok & (d > 0) & (np.abs(d - z) < tolerance)
+    return seen

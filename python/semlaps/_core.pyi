@@ -6,7 +6,7 @@ from typing import Any, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SyntheticScene", "VoxelMap", "__version__", "apply_depth_noise"]
+__all__ = ["SyntheticScene", "VoxelMap", "__version__", "apply_depth_noise", "write_mesh_ply"]
 
 __version__: str
 
@@ -31,7 +31,7 @@ class SyntheticScene:
 
 @final
 class VoxelMap:
-    """A hashed voxel-block TSDF map with colour (8x8x8-voxel blocks allocated on demand)."""
+    """A hashed voxel-block TSDF map with colour and fused class probabilities."""
 
     def __new__(
         cls,
@@ -41,15 +41,20 @@ class VoxelMap:
         min_depth: float = 0.1,
         max_depth: float = 8.0,
         max_blocks: int = 400_000,
+        num_classes: int = 21,
     ) -> VoxelMap: ...
     @property
     def voxel_size(self) -> float: ...
     @property
     def truncation(self) -> float: ...
     @property
+    def num_classes(self) -> int: ...
+    @property
     def block_count(self) -> int: ...
     @property
     def frame_count(self) -> int: ...
+    @property
+    def revision(self) -> int: ...
     def integrate(
         self,
         depth: NDArray[np.float32],
@@ -57,8 +62,29 @@ class VoxelMap:
         pose: NDArray[np.float64],
         color: NDArray[np.uint8] | None = None,
     ) -> dict[str, Any]: ...
+    def fuse(
+        self,
+        probs: NDArray[np.float32],
+        depth: NDArray[np.float32],
+        intrinsics: NDArray[np.float64],
+        pose: NDArray[np.float64],
+        tolerance: float = 0.05,
+    ) -> dict[str, Any]: ...
     def surface(self, min_weight: float = 1.0, since: int = 0) -> dict[str, NDArray[Any]]: ...
+    def mesh(self, min_weight: float = 1.0) -> dict[str, NDArray[Any]]: ...
+    def transfer_labels(self, points: NDArray[np.float32], radius: float = 0.05) -> dict[str, NDArray[Any]]: ...
+    def save(self, path: str | PathLike[str]) -> None: ...
+    @staticmethod
+    def load(path: str | PathLike[str]) -> VoxelMap: ...
 
+def write_mesh_ply(
+    path: str | PathLike[str],
+    vertices: NDArray[np.float32],
+    faces: NDArray[np.int32],
+    colors: NDArray[np.uint8],
+    labels: NDArray[np.uint16],
+    instances: NDArray[np.uint16] | None = None,
+) -> None: ...
 def apply_depth_noise(
     depth: NDArray[np.float32], incidence: NDArray[np.float32], sensor: str, seed: int = 0, frame: int = 0
 ) -> NDArray[np.uint16]: ...

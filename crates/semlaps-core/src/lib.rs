@@ -4,12 +4,15 @@
 //! Modules follow the stages of the system:
 //! - [`camera`]: pinhole intrinsics and rigid camera poses, with validation;
 //! - [`synthetic`]: procedural indoor RGB-D scenes with exact ground truth;
+//! - [`map`]: the dense semantic voxel map (TSDF, label fusion, surface, meshes, persistence);
+//! - [`mesh`]: labelled triangle meshes;
 //! - [`io`]: file formats (binary PLY meshes).
 
 pub mod camera;
 pub mod error;
 pub mod io;
 pub mod map;
+pub mod mesh;
 pub mod synthetic;
 
 pub use error::{Error, Result};

@@ -5,18 +5,19 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use numpy::ndarray::{Array1, Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2};
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use semlaps_core::camera::{pose_from_matrix, Intrinsics};
-use semlaps_core::map::{MapConfig, VoxelMap as CoreVoxelMap};
 use semlaps_core::synthetic::sensor::DepthSensor;
 use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Scene, SceneConfig};
 use semlaps_core::Error;
 
-fn to_py_err(e: Error) -> PyErr {
+mod map;
+
+pub(crate) fn to_py_err(e: Error) -> PyErr {
     match e {
         Error::InvalidInput(msg) => PyValueError::new_err(msg),
         Error::Io { .. } => PyOSError::new_err(e.to_string()),
@@ -24,13 +25,13 @@ fn to_py_err(e: Error) -> PyErr {
 }
 
 /// Runs `f` without the GIL, mapping errors and panics to Python exceptions.
-fn run<T: Send>(py: Python<'_>, f: impl FnOnce() -> Result<T, Error> + Send) -> PyResult<T> {
+pub(crate) fn run<T: Send>(py: Python<'_>, f: impl FnOnce() -> Result<T, Error> + Send) -> PyResult<T> {
     py.detach(|| catch_unwind(AssertUnwindSafe(f)))
         .map_err(|_| PyRuntimeError::new_err("internal error in semlaps-core (a bug: please report it)"))?
         .map_err(to_py_err)
 }
 
-fn matrix4(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<nalgebra::Matrix4<f64>> {
+pub(crate) fn matrix4(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<nalgebra::Matrix4<f64>> {
     let v = a.as_array();
     if v.shape() != [4, 4] {
         return Err(PyValueError::new_err(format!("{what} must have shape (4, 4), got {:?}", v.shape())));
@@ -38,7 +39,7 @@ fn matrix4(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<nalgebra::Matr
     Ok(nalgebra::Matrix4::from_fn(|r, c| v[[r, c]]))
 }
 
-fn intrinsics(k: &PyReadonlyArray2<'_, f64>, width: usize, height: usize) -> PyResult<Intrinsics> {
+pub(crate) fn intrinsics(k: &PyReadonlyArray2<'_, f64>, width: usize, height: usize) -> PyResult<Intrinsics> {
     let v = k.as_array();
     if v.shape() != [3, 3] {
         return Err(PyValueError::new_err(format!("intrinsics must have shape (3, 3), got {:?}", v.shape())));
@@ -230,127 +231,12 @@ fn apply_depth_noise<'py>(
     Array2::from_shape_vec((h, w), mm).map(|a| a.into_pyarray(py)).map_err(|e| PyRuntimeError::new_err(e.to_string()))
 }
 
-/// A hashed voxel-block TSDF map with colour (8x8x8-voxel blocks allocated on demand).
-#[pyclass(module = "semlaps._core")]
-struct VoxelMap {
-    map: CoreVoxelMap,
-}
-
-#[pymethods]
-impl VoxelMap {
-    #[new]
-    #[pyo3(signature = (voxel_size=0.02, truncation_voxels=4.0, max_weight=100.0, min_depth=0.1, max_depth=8.0, max_blocks=400_000))]
-    fn new(
-        voxel_size: f32,
-        truncation_voxels: f32,
-        max_weight: f32,
-        min_depth: f32,
-        max_depth: f32,
-        max_blocks: usize,
-    ) -> PyResult<Self> {
-        let config = MapConfig { voxel_size, truncation_voxels, max_weight, min_depth, max_depth, max_blocks };
-        Ok(VoxelMap { map: CoreVoxelMap::new(config).map_err(to_py_err)? })
-    }
-
-    #[getter]
-    fn voxel_size(&self) -> f32 {
-        self.map.config().voxel_size
-    }
-
-    /// Truncation distance in metres.
-    #[getter]
-    fn truncation(&self) -> f32 {
-        self.map.config().truncation()
-    }
-
-    #[getter]
-    fn block_count(&self) -> usize {
-        self.map.block_count()
-    }
-
-    #[getter]
-    fn frame_count(&self) -> u64 {
-        self.map.frame_count()
-    }
-
-    /// Fuses a depth frame (H, W) float32 metres (0 = invalid) and optional colour
-    /// (H, W, 3) uint8 seen with `intrinsics` (3x3) from `pose` (4x4 camera-to-world).
-    /// Returns {"frame": n, "blocks": changed block keys (B, 3) int32, "allocated": count}.
-    /// On error the map is unchanged.
-    #[pyo3(signature = (depth, intrinsics, pose, color=None))]
-    fn integrate<'py>(
-        &mut self,
-        py: Python<'py>,
-        depth: PyReadonlyArray2<'py, f32>,
-        intrinsics: PyReadonlyArray2<'py, f64>,
-        pose: PyReadonlyArray2<'py, f64>,
-        color: Option<PyReadonlyArray3<'py, u8>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let d = depth.as_array();
-        let (h, w) = (d.shape()[0], d.shape()[1]);
-        let k = self::intrinsics(&intrinsics, w, h)?;
-        let pose = pose_from_matrix(&matrix4(&pose, "pose")?).map_err(to_py_err)?;
-        let depth: Vec<f32> = d.iter().copied().collect();
-        let color: Option<Vec<u8>> = match &color {
-            None => None,
-            Some(c) => {
-                let c = c.as_array();
-                if c.shape() != [h, w, 3] {
-                    return Err(PyValueError::new_err(format!(
-                        "colour must have shape ({h}, {w}, 3) to match depth, got {:?}",
-                        c.shape()
-                    )));
-                }
-                Some(c.iter().copied().collect())
-            }
-        };
-        let map = &mut self.map;
-        let up = run(py, || map.integrate(&depth, color.as_deref(), &k, &pose))?;
-        let keys: Vec<i32> = up.blocks.iter().flatten().copied().collect();
-        let out = PyDict::new(py);
-        out.set_item("frame", up.frame)?;
-        let keys =
-            Array2::from_shape_vec((up.blocks.len(), 3), keys).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        out.set_item("blocks", keys.into_pyarray(py))?;
-        out.set_item("allocated", up.allocated)?;
-        Ok(out)
-    }
-
-    /// Surface voxels (one layer at each zero crossing of the TSDF) with at least
-    /// `min_weight`, in blocks changed after frame `since` (0 = all). Returns a dict of
-    /// `voxels` (N, 3) int64, `centers` (N, 3) float32, `normals` (N, 3) float32,
-    /// `sdf` (N,) float32 metres, `colors` (N, 3) uint8, `weights` (N,) float32.
-    #[pyo3(signature = (min_weight=1.0, since=0))]
-    fn surface<'py>(&self, py: Python<'py>, min_weight: f32, since: u64) -> PyResult<Bound<'py, PyDict>> {
-        let map = &self.map;
-        let s = run(py, || Ok(map.surface(min_weight, since)))?;
-        let n = s.voxels.len();
-        let err = |e: numpy::ndarray::ShapeError| PyRuntimeError::new_err(e.to_string());
-        let out = PyDict::new(py);
-        out.set_item("voxels", Array2::from_shape_vec((n, 3), s.voxels.concat()).map_err(err)?.into_pyarray(py))?;
-        out.set_item("centers", Array2::from_shape_vec((n, 3), s.centers.concat()).map_err(err)?.into_pyarray(py))?;
-        out.set_item("normals", Array2::from_shape_vec((n, 3), s.normals.concat()).map_err(err)?.into_pyarray(py))?;
-        out.set_item("sdf", Array1::from_vec(s.sdf).into_pyarray(py))?;
-        out.set_item("colors", Array2::from_shape_vec((n, 3), s.colors.concat()).map_err(err)?.into_pyarray(py))?;
-        out.set_item("weights", Array1::from_vec(s.weights).into_pyarray(py))?;
-        Ok(out)
-    }
-
-    fn __repr__(&self) -> String {
-        format!(
-            "VoxelMap(voxel_size={}, blocks={}, frames={})",
-            self.map.config().voxel_size,
-            self.map.block_count(),
-            self.map.frame_count()
-        )
-    }
-}
-
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<SyntheticScene>()?;
-    m.add_class::<VoxelMap>()?;
+    m.add_class::<map::VoxelMap>()?;
+    m.add_function(wrap_pyfunction!(map::write_mesh_ply, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     Ok(())
 }

@@ -1,13 +1,13 @@
 //! Binary little-endian PLY output of labelled triangle meshes, laid out like ScanNet's
 //! `*_vh_clean_2.labels.ply` (x y z float, red green blue alpha uchar, label ushort,
-//! faces as `list uchar int`), plus an `instance` ushort per vertex.
+//! faces as `list uchar int`), plus an `instance` ushort per vertex when the mesh has them.
 //! Files are written to a temporary name and renamed, so a reader never sees half a file.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use crate::synthetic::gt_mesh::TriMesh;
+use crate::mesh::TriMesh;
 use crate::{Error, Result};
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -17,7 +17,8 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
 /// Writes `mesh` to `path` atomically.
 pub fn write_labelled_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
     let n = mesh.vertices.len();
-    if mesh.colors.len() != n || mesh.labels.len() != n || mesh.instances.len() != n {
+    let with_instances = !mesh.instances.is_empty();
+    if mesh.colors.len() != n || mesh.labels.len() != n || (with_instances && mesh.instances.len() != n) {
         return Err(Error::invalid("mesh attribute arrays must have one entry per vertex"));
     }
     if let Some(bad) = mesh.faces.iter().flatten().find(|&&i| i as usize >= n) {
@@ -30,8 +31,9 @@ pub fn write_labelled_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
         "ply\nformat binary_little_endian 1.0\ncomment written by semlaps\nelement vertex {n}\n\
          property float x\nproperty float y\nproperty float z\n\
          property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\n\
-         property ushort label\nproperty ushort instance\n\
+         property ushort label\n{}\
          element face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        if with_instances { "property ushort instance\n" } else { "" },
         mesh.faces.len()
     );
     let write = |out: &mut BufWriter<File>| -> std::io::Result<()> {
@@ -43,7 +45,9 @@ pub fn write_labelled_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
             out.write_all(&mesh.colors[i])?;
             out.write_all(&[255])?;
             out.write_all(&mesh.labels[i].to_le_bytes())?;
-            out.write_all(&mesh.instances[i].to_le_bytes())?;
+            if with_instances {
+                out.write_all(&mesh.instances[i].to_le_bytes())?;
+            }
         }
         for f in &mesh.faces {
             out.write_all(&[3])?;

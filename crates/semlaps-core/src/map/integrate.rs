@@ -10,8 +10,8 @@ use crate::{Error, Result};
 /// What one integration changed.
 #[derive(Clone, Debug, Default)]
 pub struct Update {
-    /// The frame number (1-based) this update was.
-    pub frame: u64,
+    /// The map revision after this update.
+    pub revision: u64,
     /// Blocks whose voxels changed, newly allocated ones included.
     pub blocks: Vec<BlockKey>,
     /// How many of them were allocated by this frame.
@@ -64,7 +64,8 @@ impl VoxelMap {
 
         // 2. Update the voxels of those blocks, in parallel over blocks.
         self.frames += 1;
-        let frame = self.frames;
+        self.revision += 1;
+        let revision = self.revision;
         let cfg = &self.config;
         let (trunc, vs) = (cfg.truncation(), cfg.voxel_size);
         let world_to_cam = pose.inverse();
@@ -127,17 +128,17 @@ impl VoxelMap {
                     }
                 }
                 if any {
-                    block.updated = frame;
+                    block.updated = revision;
                     Some(key)
                 } else {
                     None
                 }
             })
             .collect();
-        Ok(Update { frame, blocks: changed, allocated: new.len() })
+        Ok(Update { revision, blocks: changed, allocated: new.len() })
     }
 
-    fn touched_blocks(
+    pub(super) fn touched_blocks(
         &self,
         depth: &[f32],
         k: &Intrinsics,

@@ -3,16 +3,29 @@
 //!
 //! - [`VoxelMap::integrate`] fuses a depth (+ colour) frame projectively, in parallel
 //!   over the blocks the frame's truncation band touches, and reports which blocks changed;
+//! - [`VoxelMap::fuse`] multiplies per-pixel class probabilities into the voxels near
+//!   the observed surface (Bayesian fusion, kept separate from integration);
 //! - [`VoxelMap::surface`] lists the voxels at the zero crossing with normals from the
-//!   TSDF gradient (across block borders), optionally only those changed since a frame.
+//!   TSDF gradient (across block borders), optionally only those changed since a revision;
+//! - [`VoxelMap::mesh`] extracts a labelled triangle mesh, [`VoxelMap::transfer_labels`]
+//!   gives labels to arbitrary points, and [`persist`] saves and loads the whole map.
+//!
+//! Every call that changes the map bumps its revision; blocks remember the revision that
+//! last changed them, so later stages can work on what changed only.
 
+mod fusion;
 mod integrate;
+mod mesh;
+pub mod persist;
 mod surface;
+mod transfer;
 
 use rustc_hash::FxHashMap;
 
+pub use fusion::{FuseUpdate, ProbabilityImage};
 pub use integrate::Update;
 pub use surface::Surface;
+pub use transfer::Transfer;
 
 use crate::{Error, Result};
 
@@ -36,6 +49,8 @@ pub struct MapConfig {
     pub max_depth: f32,
     /// Allocating more blocks than this is refused (memory bound).
     pub max_blocks: usize,
+    /// Length of the fused class-probability vectors (21: unlabelled + ScanNet-20).
+    pub num_classes: usize,
 }
 
 impl Default for MapConfig {
@@ -47,6 +62,7 @@ impl Default for MapConfig {
             min_depth: 0.1,
             max_depth: 8.0,
             max_blocks: 400_000,
+            num_classes: 21,
         }
     }
 }
@@ -76,6 +92,9 @@ impl MapConfig {
         if self.max_blocks == 0 {
             return Err(Error::invalid("max_blocks must be positive"));
         }
+        if !(2..=256).contains(&self.num_classes) {
+            return Err(Error::invalid(format!("num_classes must be in 2..=256, got {}", self.num_classes)));
+        }
         Ok(())
     }
 }
@@ -88,8 +107,36 @@ pub struct Block {
     pub weight: [f32; BLOCK_VOXELS],
     /// Running mean colour, 0..255 per channel.
     pub color: [[f32; 3]; BLOCK_VOXELS],
-    /// The last frame (1-based) that changed this block.
+    /// The map revision that last changed this block (geometry or labels).
     pub updated: u64,
+    /// Fused class probabilities of the voxels that have been labelled.
+    pub labels: Option<Box<LabelStore>>,
+}
+
+/// Class probabilities of a block's labelled voxels: `slot[i]` indexes the `C`-long
+/// runs of `probs` and `observations` (u16::MAX: voxel i has none and keeps the prior).
+#[derive(Clone)]
+pub struct LabelStore {
+    pub slot: [u16; BLOCK_VOXELS],
+    pub probs: Vec<f32>,
+    pub observations: Vec<u32>,
+}
+
+impl LabelStore {
+    pub const NONE: u16 = u16::MAX;
+
+    fn new() -> Box<LabelStore> {
+        Box::new(LabelStore { slot: [Self::NONE; BLOCK_VOXELS], probs: Vec::new(), observations: Vec::new() })
+    }
+
+    /// Probabilities and observation count of voxel `i`, if it has been labelled.
+    pub fn get(&self, i: usize, classes: usize) -> Option<(&[f32], u32)> {
+        let s = self.slot[i];
+        (s != Self::NONE).then(|| {
+            let s = s as usize;
+            (&self.probs[s * classes..(s + 1) * classes], self.observations[s])
+        })
+    }
 }
 
 impl Block {
@@ -99,6 +146,7 @@ impl Block {
             weight: [0.0; BLOCK_VOXELS],
             color: [[0.0; 3]; BLOCK_VOXELS],
             updated: 0,
+            labels: None,
         })
     }
 }
@@ -114,12 +162,20 @@ pub struct VoxelMap {
     keys: Vec<BlockKey>,
     blocks: Vec<Box<Block>>,
     frames: u64,
+    revision: u64,
 }
 
 impl VoxelMap {
     pub fn new(config: MapConfig) -> Result<Self> {
         config.validate()?;
-        Ok(VoxelMap { config, index: FxHashMap::default(), keys: Vec::new(), blocks: Vec::new(), frames: 0 })
+        Ok(VoxelMap {
+            config,
+            index: FxHashMap::default(),
+            keys: Vec::new(),
+            blocks: Vec::new(),
+            frames: 0,
+            revision: 0,
+        })
     }
 
     pub fn config(&self) -> &MapConfig {
@@ -135,16 +191,35 @@ impl VoxelMap {
         self.frames
     }
 
+    /// Changes made so far (integrations and fusions).
+    pub fn revision(&self) -> u64 {
+        self.revision
+    }
+
+    /// Blocks whose contents changed after `revision`.
+    pub fn changed_blocks(&self, revision: u64) -> Vec<BlockKey> {
+        let mut keys: Vec<BlockKey> =
+            (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > revision).map(|i| self.keys[i]).collect();
+        keys.sort_unstable();
+        keys
+    }
+
+    /// Block key and voxel index of global voxel `v`.
+    #[inline]
+    pub fn locate(v: [i64; 3]) -> (BlockKey, usize) {
+        let s = BLOCK_SIDE as i64;
+        let key = [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32];
+        (key, voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize))
+    }
+
     pub fn block(&self, key: &BlockKey) -> Option<&Block> {
         self.index.get(key).map(|&i| &*self.blocks[i as usize])
     }
 
     /// (tsdf, weight) of the voxel with global integer coordinates `v`, if allocated.
     pub fn voxel(&self, v: [i64; 3]) -> Option<(f32, f32)> {
-        let s = BLOCK_SIDE as i64;
-        let key = [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32];
+        let (key, i) = Self::locate(v);
         let b = self.block(&key)?;
-        let i = voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize);
         Some((b.tsdf[i], b.weight[i]))
     }
 
@@ -153,5 +228,16 @@ impl VoxelMap {
     pub fn voxel_center(&self, v: [i64; 3]) -> [f32; 3] {
         let s = self.config.voxel_size;
         [(v[0] as f32 + 0.5) * s, (v[1] as f32 + 0.5) * s, (v[2] as f32 + 0.5) * s]
+    }
+}
+
+impl std::fmt::Debug for VoxelMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VoxelMap")
+            .field("voxel_size", &self.config.voxel_size)
+            .field("blocks", &self.blocks.len())
+            .field("frames", &self.frames)
+            .field("revision", &self.revision)
+            .finish()
     }
 }

@@ -6,6 +6,7 @@
 
 use rayon::prelude::*;
 
+use super::mesh::argmax;
 use super::{voxel_index, VoxelMap, BLOCK_SIDE};
 
 /// A real crossing lies within a couple of voxels; beyond half the truncation a sign
@@ -25,15 +26,22 @@ pub struct Surface {
     pub sdf: Vec<f32>,
     pub colors: Vec<[u8; 3]>,
     pub weights: Vec<f32>,
+    /// Most probable fused class (0 where nothing was fused).
+    pub labels: Vec<u16>,
+    /// `num_classes` fused probabilities per voxel (the uniform prior where nothing was fused).
+    pub probs: Vec<f32>,
+    /// How many frames were fused into each voxel.
+    pub observations: Vec<u32>,
 }
 
 impl VoxelMap {
-    /// Surface voxels with at least `min_weight`, in blocks changed after frame `since`
+    /// Surface voxels with at least `min_weight`, in blocks changed after revision `since`
     /// (0 = all). Ordered by block key, then voxel index: deterministic.
     pub fn surface(&self, min_weight: f32, since: u64) -> Surface {
         let mut order: Vec<usize> = (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > since).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
         let trunc = self.config.truncation();
+        let classes = self.config.num_classes;
         let parts: Vec<Surface> = order
             .par_iter()
             .map(|&bi| {
@@ -64,6 +72,18 @@ impl VoxelMap {
                             out.sdf.push(t * trunc);
                             out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
                             out.weights.push(block.weight[i]);
+                            match block.labels.as_ref().and_then(|l| l.get(i, classes)) {
+                                Some((p, n)) => {
+                                    out.labels.push(argmax(p));
+                                    out.probs.extend_from_slice(p);
+                                    out.observations.push(n);
+                                }
+                                None => {
+                                    out.labels.push(0);
+                                    out.probs.extend(std::iter::repeat_n(1.0 / classes as f32, classes));
+                                    out.observations.push(0);
+                                }
+                            }
                         }
                     }
                 }
@@ -78,6 +98,9 @@ impl VoxelMap {
             all.sdf.extend(p.sdf);
             all.colors.extend(p.colors);
             all.weights.extend(p.weights);
+            all.labels.extend(p.labels);
+            all.probs.extend(p.probs);
+            all.observations.extend(p.observations);
         }
         all
     }

@@ -10,14 +10,7 @@ use super::geometry::Shape;
 use super::texture::to_rgb8;
 use super::Scene;
 
-#[derive(Clone, Debug, Default)]
-pub struct TriMesh {
-    pub vertices: Vec<[f32; 3]>,
-    pub faces: Vec<[u32; 3]>,
-    pub colors: Vec<[u8; 3]>,
-    pub labels: Vec<u16>,
-    pub instances: Vec<u16>,
-}
+pub use crate::mesh::TriMesh;
 
 struct Welder<'a> {
     scene: &'a Scene,

@@ -1,0 +1,266 @@
+//! Bayesian label fusion (as in SemanticFusion): every voxel near the observed surface
+//! that a frame sees multiplies the frame's class probabilities at its pixel into its
+//! own vector, which is then renormalised. Voxels never seen keep the uniform prior.
+
+use rayon::prelude::*;
+
+use super::{voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
+use crate::camera::{Intrinsics, Pose};
+use crate::{Error, Result};
+
+/// Input probabilities are floored here so that one confident frame cannot make a class
+/// impossible for good.
+const INPUT_FLOOR: f32 = 1e-3;
+/// Stored probabilities never fall below this (f32 would underflow to 0 and stick).
+const STATE_FLOOR: f32 = 1e-30;
+/// Voxels within this many voxel sizes of the surface receive labels.
+const LABEL_BAND_VOXELS: f32 = 2.0;
+
+#[derive(Clone, Debug, Default)]
+pub struct FuseUpdate {
+    /// The map revision after this fusion.
+    pub revision: u64,
+    /// Voxels that received this frame's probabilities.
+    pub voxels: usize,
+    /// Blocks with at least one such voxel.
+    pub blocks: Vec<BlockKey>,
+}
+
+/// A frame's class probabilities: `classes` values per pixel, row-major.
+pub struct ProbabilityImage<'a> {
+    pub data: &'a [f32],
+    pub width: usize,
+    pub height: usize,
+    pub classes: usize,
+}
+
+impl VoxelMap {
+    /// Fuses `probs` (possibly at a lower resolution than depth, same field of view) into
+    /// the voxels that `depth` (metres, seen with `k` from `pose`) shows: a voxel is seen
+    /// when it projects inside the image and its depth is within `tolerance` metres of the
+    /// measurement. On error the map is unchanged.
+    pub fn fuse(
+        &mut self,
+        probs: &ProbabilityImage,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &Pose,
+        tolerance: f32,
+    ) -> Result<FuseUpdate> {
+        k.validate()?;
+        let c = self.config.num_classes;
+        let (w, h) = (k.width, k.height);
+        if probs.classes != c {
+            return Err(Error::invalid(format!("probabilities have {} classes, the map has {c}", probs.classes)));
+        }
+        if probs.width == 0 || probs.height == 0 || probs.data.len() != probs.width * probs.height * c {
+            return Err(Error::invalid(format!(
+                "probability image holds {} values, expected {}x{}x{c}",
+                probs.data.len(),
+                probs.height,
+                probs.width
+            )));
+        }
+        if let Some(bad) = probs.data.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+            return Err(Error::invalid(format!("probabilities must be finite and non-negative, found {bad}")));
+        }
+        if depth.len() != w * h {
+            return Err(Error::invalid(format!("depth has {} values, expected {w}x{h}", depth.len())));
+        }
+        if !(tolerance.is_finite() && tolerance > 0.0) {
+            return Err(Error::invalid(format!("tolerance must be positive, got {tolerance}")));
+        }
+        let (dmin, dmax) = (self.config.min_depth, self.config.max_depth);
+        let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
+
+        let candidates: Vec<usize> = self
+            .touched_blocks(depth, k, pose, &valid)
+            .iter()
+            .filter_map(|key| self.index.get(key).map(|&i| i as usize))
+            .collect();
+        let mut selected = vec![false; self.blocks.len()];
+        for &i in &candidates {
+            selected[i] = true;
+        }
+
+        self.revision += 1;
+        let revision = self.revision;
+        let band = LABEL_BAND_VOXELS * self.config.voxel_size / self.config.truncation();
+        let vs = self.config.voxel_size;
+        let world_to_cam = pose.inverse();
+        let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
+        let tr = world_to_cam.translation.vector.cast::<f32>();
+        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
+        // Pixel coordinates at the probability resolution (pixel centres at integers).
+        let (sx, sy) = (probs.width as f32 / w as f32, probs.height as f32 / h as f32);
+        let keys = &self.keys;
+        let results: Vec<(BlockKey, usize)> = self
+            .blocks
+            .par_iter_mut()
+            .enumerate()
+            .filter(|(i, _)| selected[*i])
+            .filter_map(|(i, block)| {
+                let key = keys[i];
+                let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
+                let mut fused = 0;
+                let mut q = vec![0f32; c];
+                for z in 0..BLOCK_SIDE {
+                    for y in 0..BLOCK_SIDE {
+                        for x in 0..BLOCK_SIDE {
+                            let vi = voxel_index(x, y, z);
+                            if block.weight[vi] <= 0.0 || block.tsdf[vi].abs() > band {
+                                continue;
+                            }
+                            let p = nalgebra::Vector3::new(
+                                (origin[0] + x as f32 + 0.5) * vs,
+                                (origin[1] + y as f32 + 0.5) * vs,
+                                (origin[2] + z as f32 + 0.5) * vs,
+                            );
+                            let cam = rot * p + tr;
+                            if cam.z <= 1e-6 {
+                                continue;
+                            }
+                            let (uf, vf) = (fx * cam.x / cam.z + cx, fy * cam.y / cam.z + cy);
+                            let (u, v) = (uf.round(), vf.round());
+                            if u < 0.0 || v < 0.0 || u >= w as f32 || v >= h as f32 {
+                                continue;
+                            }
+                            let d = depth[v as usize * w + u as usize];
+                            if !valid(d) || (d - cam.z).abs() > tolerance {
+                                continue;
+                            }
+                            let pu = ((uf + 0.5) * sx - 0.5).round().clamp(0.0, (probs.width - 1) as f32) as usize;
+                            let pv = ((vf + 0.5) * sy - 0.5).round().clamp(0.0, (probs.height - 1) as f32) as usize;
+                            let obs = &probs.data[(pv * probs.width + pu) * c..(pv * probs.width + pu + 1) * c];
+                            let store = block.labels.get_or_insert_with(LabelStore::new);
+                            if store.slot[vi] == LabelStore::NONE {
+                                store.slot[vi] = store.observations.len() as u16;
+                                store.observations.push(0);
+                                store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
+                            }
+                            let s = store.slot[vi] as usize;
+                            let prior = &mut store.probs[s * c..(s + 1) * c];
+                            let mut sum = 0.0;
+                            for ((qi, &pi), &oi) in q.iter_mut().zip(prior.iter()).zip(obs) {
+                                *qi = pi * oi.max(INPUT_FLOOR);
+                                sum += *qi;
+                            }
+                            for (pi, &qi) in prior.iter_mut().zip(&q) {
+                                *pi = (qi / sum).max(STATE_FLOOR);
+                            }
+                            store.observations[s] += 1;
+                            fused += 1;
+                        }
+                    }
+                }
+                if fused > 0 {
+                    block.updated = revision;
+                    Some((key, fused))
+                } else {
+                    None
+                }
+            })
+            .collect();
+        Ok(FuseUpdate {
+            revision,
+            voxels: results.iter().map(|r| r.1).sum(),
+            blocks: results.into_iter().map(|r| r.0).collect(),
+        })
+    }
+
+    /// Fused probabilities of voxel `v` (the uniform prior if never labelled) and its
+    /// observation count.
+    pub fn voxel_probabilities(&self, v: [i64; 3]) -> (Vec<f32>, u32) {
+        let c = self.config.num_classes;
+        let (key, i) = Self::locate(v);
+        match self.block(&key).and_then(|b| b.labels.as_ref()).and_then(|l| l.get(i, c)) {
+            Some((p, n)) => (p.to_vec(), n),
+            None => (vec![1.0 / c as f32; c], 0),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::MapConfig;
+    use nalgebra::Isometry3;
+
+    fn wall(k: &Intrinsics) -> Vec<f32> {
+        vec![1.0; k.width * k.height]
+    }
+
+    fn one_hot(w: usize, h: usize, c: usize, class: usize) -> Vec<f32> {
+        let mut v = vec![0.0; w * h * c];
+        for px in 0..w * h {
+            v[px * c + class] = 1.0;
+        }
+        v
+    }
+
+    #[test]
+    fn repeated_evidence_accumulates_and_majority_wins() {
+        let k = Intrinsics::scannet_like(40, 30);
+        let pose = Isometry3::identity();
+        let cfg = MapConfig { num_classes: 3, ..MapConfig::default() };
+        let mut map = VoxelMap::new(cfg).unwrap();
+        map.integrate(&wall(&k), None, &k, &pose).unwrap();
+        // Probabilities at half resolution: fusion maps pixels across resolutions.
+        let soft: Vec<f32> = (0..20 * 15).flat_map(|_| [0.2f32, 0.5, 0.3]).collect();
+        let img = ProbabilityImage { data: &soft, width: 20, height: 15, classes: 3 };
+        let up = map.fuse(&img, &wall(&k), &k, &pose, 0.05).unwrap();
+        assert!(up.voxels > 0 && !up.blocks.is_empty());
+        // The voxel on the optical axis at the wall (z = 0.99 m).
+        let v = [0, 0, 49];
+        let (p, n) = map.voxel_probabilities(v);
+        assert_eq!(n, 1);
+        for (a, b) in p.iter().zip([0.2, 0.5, 0.3]) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        map.fuse(&img, &wall(&k), &k, &pose, 0.05).unwrap();
+        let (p, n) = map.voxel_probabilities(v);
+        let expected = [0.04f32, 0.25, 0.09].map(|x| x / 0.38);
+        assert_eq!(n, 2);
+        for (a, b) in p.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-6, "{p:?}");
+        }
+        // Two frames saying class 0 against one saying 2: class 0 wins.
+        let mut map = VoxelMap::new(MapConfig { num_classes: 3, ..MapConfig::default() }).unwrap();
+        map.integrate(&wall(&k), None, &k, &pose).unwrap();
+        for class in [0, 2, 0] {
+            let d = one_hot(40, 30, 3, class);
+            map.fuse(&ProbabilityImage { data: &d, width: 40, height: 30, classes: 3 }, &wall(&k), &k, &pose, 0.05)
+                .unwrap();
+        }
+        let (p, n) = map.voxel_probabilities(v);
+        assert_eq!(n, 3);
+        assert!(p[0] > 0.99 && p[2] < 0.01, "{p:?}");
+        // Never-seen voxels keep the uniform prior.
+        assert_eq!(map.voxel_probabilities([100, 100, 100]), (vec![1.0 / 3.0; 3], 0));
+    }
+
+    #[test]
+    fn occluded_voxels_are_not_labelled_and_bad_input_changes_nothing() {
+        let k = Intrinsics::scannet_like(40, 30);
+        let pose = Isometry3::identity();
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        map.integrate(&wall(&k), None, &k, &pose).unwrap();
+        let rev = map.revision();
+        let probs = one_hot(40, 30, 21, 5);
+        let img = ProbabilityImage { data: &probs, width: 40, height: 30, classes: 21 };
+        // A closer object now hides the wall: no wall voxel is within tolerance.
+        let near = vec![0.5; 40 * 30];
+        let up = map.fuse(&img, &near, &k, &pose, 0.05).unwrap();
+        assert_eq!(up.voxels, 0);
+        assert_eq!(map.voxel_probabilities([0, 0, 49]).1, 0);
+        let bad = ProbabilityImage { data: &probs, width: 40, height: 30, classes: 3 };
+        assert!(map.fuse(&bad, &wall(&k), &k, &pose, 0.05).unwrap_err().to_string().contains("21"));
+        let mut nan = probs.clone();
+        nan[7] = f32::NAN;
+        let img = ProbabilityImage { data: &nan, width: 40, height: 30, classes: 21 };
+        assert!(map.fuse(&img, &wall(&k), &k, &pose, 0.05).is_err());
+        let short = ProbabilityImage { data: &probs[..100], width: 40, height: 30, classes: 21 };
+        assert!(map.fuse(&short, &wall(&k), &k, &pose, 0.05).is_err());
+        assert_eq!(map.revision(), rev + 1, "only the valid call counted");
+    }
+}

@@ -1,0 +1,58 @@
+"""Segmentation metrics over the ScanNet-20 classes (label 0 is ignored in the truth)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .classes import CLASS_NAMES, NUM_CLASSES
+
+
+def confusion_matrix(truth: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """(C, C) counts, rows = truth, columns = prediction; truth 0 (unlabelled) is ignored."""
+    truth = np.asarray(truth).ravel().astype(np.int64)
+    pred = np.asarray(pred).ravel().astype(np.int64)
+    if truth.shape != pred.shape:
+        raise ValueError(f"truth has {truth.size} labels but prediction has {pred.size}")
+    for name, a in (("truth", truth), ("prediction", pred)):
+        if a.size and (a.min() < 0 or a.max() >= num_classes):
+            raise ValueError(f"{name} labels must lie in 0..{num_classes - 1}, got {a.min()}..{a.max()}")
+    keep = truth != 0
+    return np.bincount(truth[keep] * num_classes + pred[keep], minlength=num_classes**2).reshape(
+        num_classes, num_classes
+    )
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Per-class IoU and accuracy (NaN for classes absent from the truth), and their means."""
+
+    iou: np.ndarray
+    accuracy: np.ndarray
+    miou: float
+    macc: float
+    present: np.ndarray
+
+    def per_class(self) -> dict[str, dict[str, float]]:
+        return {
+            CLASS_NAMES[c]: {"iou": float(self.iou[c]), "acc": float(self.accuracy[c])}
+            for c in np.flatnonzero(self.present)
+        }
+
+
+def scores(confusion: np.ndarray) -> Scores:
+    """IoU = TP / (TP + FP + FN) and accuracy = TP / (TP + FN) per class; the means run
+    over the classes present in the truth (class 0 excluded)."""
+    cm = np.asarray(confusion, dtype=np.float64)
+    tp = np.diag(cm)
+    truth = cm.sum(axis=1)
+    predicted = cm.sum(axis=0)
+    present = truth > 0
+    present[0] = False
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(present, tp / (truth + predicted - tp), np.nan)
+        acc = np.where(present, tp / truth, np.nan)
+    if not present.any():
+        raise ValueError("the ground truth has no labelled element")
+    return Scores(iou, acc, float(np.nanmean(iou[present])), float(np.nanmean(acc[present])), present)
