@@ -1,5 +1,6 @@
 //! The voxel map's Python class.
 
+use std::borrow::Cow;
 use std::path::PathBuf;
 
 use numpy::ndarray::{Array1, Array2};
@@ -13,6 +14,14 @@ use semlaps_core::map::{persist, MapConfig, ProbabilityImage, VoxelMap as CoreVo
 use semlaps_core::mesh::TriMesh;
 
 use crate::{matrix4, run, to_py_err};
+
+/// The array's data without a copy when it is C-contiguous.
+fn contiguous<'a, T: Clone, D: numpy::ndarray::Dimension>(a: &numpy::ndarray::ArrayView<'a, T, D>) -> Cow<'a, [T]> {
+    match a.to_slice() {
+        Some(s) => Cow::Borrowed(s),
+        None => Cow::Owned(a.iter().cloned().collect()),
+    }
+}
 
 fn shape_err(e: numpy::ndarray::ShapeError) -> PyErr {
     PyRuntimeError::new_err(e.to_string())
@@ -107,18 +116,18 @@ impl VoxelMap {
         let (h, w) = (d.shape()[0], d.shape()[1]);
         let k = crate::intrinsics(&intrinsics, w, h)?;
         let pose = pose_from_matrix(&matrix4(&pose, "pose")?).map_err(to_py_err)?;
-        let depth: Vec<f32> = d.iter().copied().collect();
-        let color: Option<Vec<u8>> = match &color {
+        let depth = contiguous(&d);
+        let color_view = color.as_ref().map(|c| c.as_array());
+        let color: Option<Cow<[u8]>> = match &color_view {
             None => None,
             Some(c) => {
-                let c = c.as_array();
                 if c.shape() != [h, w, 3] {
                     return Err(PyValueError::new_err(format!(
                         "colour must have shape ({h}, {w}, 3) to match depth, got {:?}",
                         c.shape()
                     )));
                 }
-                Some(c.iter().copied().collect())
+                Some(contiguous(c))
             }
         };
         let map = &mut self.map;
@@ -151,8 +160,8 @@ impl VoxelMap {
         let k = crate::intrinsics(&intrinsics, w, h)?;
         let pose = pose_from_matrix(&matrix4(&pose, "pose")?).map_err(to_py_err)?;
         let (ph, pw, pc) = (p.shape()[0], p.shape()[1], p.shape()[2]);
-        let data: Vec<f32> = p.iter().copied().collect();
-        let depth: Vec<f32> = d.iter().copied().collect();
+        let data = contiguous(&p);
+        let depth = contiguous(&d);
         let map = &mut self.map;
         let up = run(py, || {
             let img = ProbabilityImage { data: &data, width: pw, height: ph, classes: pc };

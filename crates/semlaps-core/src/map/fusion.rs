@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::{voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
+use super::{nearest_pixel, voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -13,8 +13,13 @@ use crate::{Error, Result};
 const INPUT_FLOOR: f32 = 1e-3;
 /// Stored probabilities never fall below this (f32 would underflow to 0 and stick).
 const STATE_FLOOR: f32 = 1e-30;
-/// Voxels within this many voxel sizes of the surface receive labels.
-const LABEL_BAND_VOXELS: f32 = 2.0;
+/// Voxels within this many voxel sizes of the surface receive labels: enough for the
+/// surface layer (whose projective distance can exceed half a voxel on slanted surfaces),
+/// few enough to keep fusion cheap.
+const LABEL_BAND_VOXELS: f32 = 1.5;
+/// Pixels per sample when finding the blocks in view, as a fraction of the image width:
+/// the blocks exist already, and a 16 cm block 4 m away still spans 23 of 640 pixels.
+const FUSE_TOUCH_SAMPLES_ACROSS: usize = 80;
 
 #[derive(Clone, Debug, Default)]
 pub struct FuseUpdate {
@@ -61,7 +66,9 @@ impl VoxelMap {
                 probs.width
             )));
         }
-        if let Some(bad) = probs.data.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+        // One vectorisable pass (NaN fails both comparisons); find the culprit only on failure.
+        if !probs.data.iter().fold(true, |ok, &v| ok & (v >= 0.0) & (v <= f32::MAX)) {
+            let bad = probs.data.iter().find(|v| !(v.is_finite() && **v >= 0.0)).expect("a bad value");
             return Err(Error::invalid(format!("probabilities must be finite and non-negative, found {bad}")));
         }
         if depth.len() != w * h {
@@ -74,7 +81,7 @@ impl VoxelMap {
         let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
 
         let candidates: Vec<usize> = self
-            .touched_blocks(depth, k, pose, &valid)
+            .touched_blocks(depth, k, pose, &valid, (w / FUSE_TOUCH_SAMPLES_ACROSS).max(1))
             .iter()
             .filter_map(|key| self.index.get(key).map(|&i| i as usize))
             .collect();
@@ -102,6 +109,10 @@ impl VoxelMap {
             .filter_map(|(i, block)| {
                 let key = keys[i];
                 let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
+                let c0 = rot
+                    * nalgebra::Vector3::new((origin[0] + 0.5) * vs, (origin[1] + 0.5) * vs, (origin[2] + 0.5) * vs)
+                    + tr;
+                let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
                 let mut fused = 0;
                 let mut q = vec![0f32; c];
                 for z in 0..BLOCK_SIDE {
@@ -111,26 +122,21 @@ impl VoxelMap {
                             if block.weight[vi] <= 0.0 || block.tsdf[vi].abs() > band {
                                 continue;
                             }
-                            let p = nalgebra::Vector3::new(
-                                (origin[0] + x as f32 + 0.5) * vs,
-                                (origin[1] + y as f32 + 0.5) * vs,
-                                (origin[2] + z as f32 + 0.5) * vs,
-                            );
-                            let cam = rot * p + tr;
+                            // Camera coordinates stepped along the block's axes (no matrix product per voxel).
+                            let cam = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
                             if cam.z <= 1e-6 {
                                 continue;
                             }
                             let (uf, vf) = (fx * cam.x / cam.z + cx, fy * cam.y / cam.z + cy);
-                            let (u, v) = (uf.round(), vf.round());
-                            if u < 0.0 || v < 0.0 || u >= w as f32 || v >= h as f32 {
+                            let (Some(u), Some(v)) = (nearest_pixel(uf, w), nearest_pixel(vf, h)) else {
                                 continue;
-                            }
-                            let d = depth[v as usize * w + u as usize];
+                            };
+                            let d = depth[v * w + u];
                             if !valid(d) || (d - cam.z).abs() > tolerance {
                                 continue;
                             }
-                            let pu = ((uf + 0.5) * sx - 0.5).round().clamp(0.0, (probs.width - 1) as f32) as usize;
-                            let pv = ((vf + 0.5) * sy - 0.5).round().clamp(0.0, (probs.height - 1) as f32) as usize;
+                            let pu = nearest_pixel((uf + 0.5) * sx - 0.5, probs.width).unwrap_or(probs.width - 1);
+                            let pv = nearest_pixel((vf + 0.5) * sy - 0.5, probs.height).unwrap_or(probs.height - 1);
                             let obs = &probs.data[(pv * probs.width + pu) * c..(pv * probs.width + pu + 1) * c];
                             let store = block.labels.get_or_insert_with(LabelStore::new);
                             if store.slot[vi] == LabelStore::NONE {

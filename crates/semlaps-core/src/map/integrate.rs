@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use super::{voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
+use super::{nearest_pixel, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -21,6 +21,17 @@ pub struct Update {
 /// Pixels sampled when looking for the blocks a frame touches (every 2nd row and column:
 /// at 8 m two pixels of a 640-wide image span 3 cm, far less than a 16 cm block).
 const TOUCH_STRIDE: usize = 2;
+
+/// floor() as a cast: the libm call showed up in profiles.
+#[inline]
+fn fast_floor(x: f64) -> i32 {
+    let i = x as i32;
+    if (i as f64) > x {
+        i - 1
+    } else {
+        i
+    }
+}
 
 impl VoxelMap {
     /// Fuses `depth` (metres, row-major, 0 = invalid) and optional `color` (RGB bytes, same
@@ -43,7 +54,7 @@ impl VoxelMap {
         }
 
         // 1. Blocks the truncation band touches, gathered per row band in parallel.
-        let touched = self.touched_blocks(depth, k, pose, &valid);
+        let touched = self.touched_blocks(depth, k, pose, &valid, TOUCH_STRIDE);
         let new: Vec<BlockKey> = touched.iter().filter(|key| !self.index.contains_key(*key)).copied().collect();
         if self.blocks.len() + new.len() > self.config.max_blocks {
             return Err(Error::invalid(format!(
@@ -82,25 +93,25 @@ impl VoxelMap {
             .filter_map(|(i, block)| {
                 let key = keys[i];
                 let origin = [key[0] as f32, key[1] as f32, key[2] as f32].map(|c| c * BLOCK_SIDE as f32);
+                let c0 = rot
+                    * nalgebra::Vector3::new((origin[0] + 0.5) * vs, (origin[1] + 0.5) * vs, (origin[2] + 0.5) * vs)
+                    + tr;
+                let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
                 let mut any = false;
                 for z in 0..BLOCK_SIDE {
                     for y in 0..BLOCK_SIDE {
                         for x in 0..BLOCK_SIDE {
-                            let p = nalgebra::Vector3::new(
-                                (origin[0] + x as f32 + 0.5) * vs,
-                                (origin[1] + y as f32 + 0.5) * vs,
-                                (origin[2] + z as f32 + 0.5) * vs,
-                            );
-                            let c = rot * p + tr;
+                            // Camera coordinates stepped along the block's axes (no matrix product per voxel).
+                            let c = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
                             if c.z <= 1e-6 {
                                 continue;
                             }
-                            let u = (fx * c.x / c.z + cx).round();
-                            let v = (fy * c.y / c.z + cy).round();
-                            if u < 0.0 || v < 0.0 || u >= w as f32 || v >= h as f32 {
+                            let (Some(u), Some(v)) =
+                                (nearest_pixel(fx * c.x / c.z + cx, w), nearest_pixel(fy * c.y / c.z + cy, h))
+                            else {
                                 continue;
-                            }
-                            let pix = v as usize * w + u as usize;
+                            };
+                            let pix = v * w + u;
                             let d = depth[pix];
                             if !valid(d) {
                                 continue;
@@ -143,40 +154,47 @@ impl VoxelMap {
         depth: &[f32],
         k: &Intrinsics,
         pose: &Pose,
-        valid: &(dyn Fn(f32) -> bool + Sync),
+        valid: &(impl Fn(f32) -> bool + Sync),
+        stride: usize,
     ) -> Vec<BlockKey> {
         let (w, h) = (k.width, k.height);
         let trunc = self.config.truncation() as f64;
         let block_size = self.config.voxel_size as f64 * BLOCK_SIDE as f64;
         // Samples along each ray through the band, at most half a block apart.
         let steps = ((2.0 * trunc / (0.5 * block_size)).ceil() as usize).max(2);
-        let rows: Vec<usize> = (0..h).step_by(TOUCH_STRIDE).collect();
+        let rows: Vec<usize> = (0..h).step_by(stride).collect();
+        // Rays are cast in the world frame: origin and per-pixel direction.
+        let origin = pose.translation.vector;
+        let rot = pose.rotation.to_rotation_matrix().into_inner();
+        let inv_block = 1.0 / block_size;
         let sets: Vec<FxHashSet<BlockKey>> = rows
             .par_chunks(8)
             .map(|chunk| {
                 let mut set = FxHashSet::default();
+                // Neighbouring pixels hit the same blocks: a small direct-mapped cache of
+                // recent keys spares most hash-set inserts.
+                let mut recent = [[i32::MIN; 3]; 64];
                 for &y in chunk {
-                    let mut last = [i32::MIN; 3];
-                    for x in (0..w).step_by(TOUCH_STRIDE) {
+                    for x in (0..w).step_by(stride) {
                         let d = depth[y * w + x];
                         if !valid(d) {
                             continue;
                         }
-                        let ray = k.ray(x as f64, y as f64);
+                        let dir = rot * k.ray(x as f64, y as f64);
                         for s in 0..=steps {
                             let t = d as f64 - trunc + 2.0 * trunc * s as f64 / steps as f64;
                             if t <= 0.0 {
                                 continue;
                             }
-                            let p = pose * nalgebra::Point3::from(ray * t);
-                            let key = [
-                                (p.x / block_size).floor() as i32,
-                                (p.y / block_size).floor() as i32,
-                                (p.z / block_size).floor() as i32,
-                            ];
-                            if key != last {
+                            let p = (origin + dir * t) * inv_block;
+                            let key = [fast_floor(p.x), fast_floor(p.y), fast_floor(p.z)];
+                            let slot = (key[0].wrapping_mul(73_856_093)
+                                ^ key[1].wrapping_mul(19_349_663)
+                                ^ key[2].wrapping_mul(83_492_791)) as usize
+                                & 63;
+                            if recent[slot] != key {
+                                recent[slot] = key;
                                 set.insert(key);
-                                last = key;
                             }
                         }
                     }

@@ -151,6 +151,14 @@ impl Block {
     }
 }
 
+/// Index of the pixel nearest to image coordinate `coord` (pixel centres at integers)
+/// along an axis of `size` pixels, if inside. A plain cast: `round` is a libm call here.
+#[inline]
+pub(crate) fn nearest_pixel(coord: f32, size: usize) -> Option<usize> {
+    let t = coord + 0.5;
+    (t >= 0.0 && t < size as f32).then_some(t as usize)
+}
+
 #[inline]
 pub fn voxel_index(x: usize, y: usize, z: usize) -> usize {
     x + BLOCK_SIDE * (y + BLOCK_SIDE * z)

@@ -61,10 +61,11 @@ impl VoxelMap {
                                 key[1] as i64 * s + y as i64,
                                 key[2] as i64 * s + z as i64,
                             ];
-                            if !self.at_crossing(v, t, min_weight) {
+                            let nb = self.neighbours(block, v, [x, y, z], min_weight);
+                            if !at_crossing(&nb, t) {
                                 continue;
                             }
-                            let Some(n) = self.gradient(v, t, min_weight) else { continue };
+                            let Some(n) = gradient(&nb, t) else { continue };
                             let c = block.color[i];
                             out.voxels.push(v);
                             out.centers.push(self.voxel_center(v));
@@ -105,41 +106,53 @@ impl VoxelMap {
         all
     }
 
-    /// Whether a face neighbour of voxel `v` (value `t`) has the other sign and is no
-    /// closer to zero.
-    fn at_crossing(&self, v: [i64; 3], t: f32, min_weight: f32) -> bool {
+    /// TSDF values of the six face neighbours of voxel `v` (local coordinates `local` in
+    /// `block`), ordered -x, +x, -y, +y, -z, +z; None where unobserved. Neighbours inside
+    /// the block are read directly, the others through the block index.
+    fn neighbours(&self, block: &super::Block, v: [i64; 3], local: [usize; 3], min_weight: f32) -> [Option<f32>; 6] {
+        let mut out = [None; 6];
         for axis in 0..3 {
-            for step in [-1, 1] {
-                let mut n = v;
-                n[axis] += step;
-                if let Some((tn, wn)) = self.voxel(n) {
-                    if wn >= min_weight && (tn < 0.0) != (t < 0.0) && t.abs() <= tn.abs() {
-                        return true;
+            for (j, step) in [-1i64, 1].into_iter().enumerate() {
+                let l = local[axis] as i64 + step;
+                let (t, w) = if (0..BLOCK_SIDE as i64).contains(&l) {
+                    let mut q = local;
+                    q[axis] = l as usize;
+                    let i = voxel_index(q[0], q[1], q[2]);
+                    (block.tsdf[i], block.weight[i])
+                } else {
+                    let mut n = v;
+                    n[axis] += step;
+                    match self.voxel(n) {
+                        Some(tw) => tw,
+                        None => continue,
                     }
+                };
+                if w >= min_weight {
+                    out[2 * axis + j] = Some(t);
                 }
             }
         }
-        false
+        out
     }
+}
 
-    /// Normalised TSDF gradient at voxel `v` (whose value is `t`): central differences
-    /// where both neighbours are observed, one-sided where only one is.
-    fn gradient(&self, v: [i64; 3], t: f32, min_weight: f32) -> Option<[f32; 3]> {
-        let mut g = [0.0f32; 3];
-        for (axis, gi) in g.iter_mut().enumerate() {
-            let mut lo = v;
-            let mut hi = v;
-            lo[axis] -= 1;
-            hi[axis] += 1;
-            let known = |p: [i64; 3]| self.voxel(p).filter(|&(_, w)| w >= min_weight).map(|(tsdf, _)| tsdf);
-            *gi = match (known(lo), known(hi)) {
-                (Some(a), Some(b)) => (b - a) / 2.0,
-                (Some(a), None) => t - a,
-                (None, Some(b)) => b - t,
-                (None, None) => return None,
-            };
-        }
-        let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-        (n > 1e-6).then(|| [g[0] / n, g[1] / n, g[2] / n])
+/// Whether a face neighbour has the other sign and is no closer to zero than `t`.
+fn at_crossing(nb: &[Option<f32>; 6], t: f32) -> bool {
+    nb.iter().flatten().any(|&tn| (tn < 0.0) != (t < 0.0) && t.abs() <= tn.abs())
+}
+
+/// Normalised TSDF gradient from the neighbours: central differences where both are
+/// observed, one-sided where only one is.
+fn gradient(nb: &[Option<f32>; 6], t: f32) -> Option<[f32; 3]> {
+    let mut g = [0.0f32; 3];
+    for (axis, gi) in g.iter_mut().enumerate() {
+        *gi = match (nb[2 * axis], nb[2 * axis + 1]) {
+            (Some(a), Some(b)) => (b - a) / 2.0,
+            (Some(a), None) => t - a,
+            (None, Some(b)) => b - t,
+            (None, None) => return None,
+        };
     }
+    let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+    (n > 1e-6).then(|| [g[0] / n, g[1] / n, g[2] / n])
 }

@@ -1,0 +1,89 @@
+//! Voxel-map speed on recorded synthetic frames (a room walked through at 640x480):
+//! integration at 2 cm and 1 cm voxels, Bayesian fusion of a 320x240x21 probability
+//! image, and extraction of the surface a frame changed. Set RAYON_NUM_THREADS=1 for
+//! single-core figures.
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use semlaps_core::camera::{Intrinsics, Pose};
+use semlaps_core::map::{MapConfig, ProbabilityImage, VoxelMap};
+use semlaps_core::synthetic::{render, sensor, trajectory, Scene, SceneConfig};
+
+struct Recorded {
+    k: Intrinsics,
+    frames: Vec<(Vec<f32>, Vec<u8>, Pose)>,
+}
+
+fn record(frames: usize) -> Recorded {
+    let scene = Scene::generate(3, &SceneConfig::default());
+    let k = Intrinsics::scannet_like(640, 480);
+    let poses = trajectory::walk(&scene, frames * 5, &Default::default());
+    let frames = poses
+        .iter()
+        .step_by(5)
+        .enumerate()
+        .map(|(i, pose)| {
+            let out = render::render(&scene, &k, pose);
+            let mm = sensor::apply(sensor::DepthSensor::Kinect, &out.depth, &out.incidence, 640, 1, i as u64).unwrap();
+            (mm.iter().map(|&d| d as f32 / 1000.0).collect(), out.color, *pose)
+        })
+        .collect();
+    Recorded { k, frames }
+}
+
+fn map_with(rec: &Recorded, voxel_size: f32) -> VoxelMap {
+    let mut map = VoxelMap::new(MapConfig { voxel_size, ..MapConfig::default() }).unwrap();
+    for (d, c, p) in &rec.frames {
+        map.integrate(d, Some(c), &rec.k, p).unwrap();
+    }
+    map
+}
+
+fn bench_map(c: &mut Criterion) {
+    let rec = record(40);
+    for voxel_size in [0.02f32, 0.01] {
+        let mut map = map_with(&rec, voxel_size);
+        let mut i = 0;
+        c.bench_function(&format!("integrate 640x480 voxel {voxel_size}"), |b| {
+            b.iter(|| {
+                i = (i + 1) % rec.frames.len();
+                let (d, col, p) = &rec.frames[i];
+                map.integrate(d, Some(col), &rec.k, p).unwrap()
+            })
+        });
+    }
+    let mut map = map_with(&rec, 0.02);
+    let probs: Vec<f32> = (0..320 * 240).flat_map(|px| (0..21).map(move |c| ((px + c) % 21) as f32 / 210.0)).collect();
+    let mut i = 0;
+    c.bench_function("fuse 320x240x21 into a room map", |b| {
+        b.iter(|| {
+            i = (i + 1) % rec.frames.len();
+            let (d, _, p) = &rec.frames[i];
+            let img = ProbabilityImage { data: &probs, width: 320, height: 240, classes: 21 };
+            map.fuse(&img, d, &rec.k, p, 0.05).unwrap()
+        })
+    });
+    c.bench_function("surface changed by one frame", |b| {
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for n in 0..iters as usize {
+                let (d, col, p) = &rec.frames[n % rec.frames.len()];
+                let before = map.revision();
+                map.integrate(d, Some(col), &rec.k, p).unwrap();
+                let t = Instant::now();
+                std::hint::black_box(map.surface(1.0, before));
+                total += t.elapsed();
+            }
+            total
+        })
+    });
+    c.bench_function("mesh of the room", |b| b.iter(|| map.mesh(1.0)));
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(20);
+    targets = bench_map
+}
+criterion_main!(benches);
