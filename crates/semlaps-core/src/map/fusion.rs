@@ -67,7 +67,7 @@ impl VoxelMap {
             )));
         }
         // One vectorisable pass (NaN fails both comparisons); find the culprit only on failure.
-        if !probs.data.iter().fold(true, |ok, &v| ok & (v >= 0.0) & (v <= f32::MAX)) {
+        if !probs.data.iter().fold(true, |ok, &v| ok & (0.0..=f32::MAX).contains(&v)) {
             let bad = probs.data.iter().find(|v| !(v.is_finite() && **v >= 0.0)).expect("a bad value");
             return Err(Error::invalid(format!("probabilities must be finite and non-negative, found {bad}")));
         }

@@ -18,9 +18,9 @@ pub struct Update {
     pub allocated: usize,
 }
 
-/// Pixels sampled when looking for the blocks a frame touches (every 2nd row and column:
-/// at 8 m two pixels of a 640-wide image span 3 cm, far less than a 16 cm block).
-const TOUCH_STRIDE: usize = 2;
+/// Rays cast across the image width when looking for the blocks a frame touches (at
+/// 640 px, every 3rd pixel: at 8 m three pixels span 4 cm, a quarter of a 16 cm block).
+const TOUCH_SAMPLES_ACROSS: usize = 200;
 
 /// floor() as a cast: the libm call showed up in profiles.
 #[inline]
@@ -54,7 +54,7 @@ impl VoxelMap {
         }
 
         // 1. Blocks the truncation band touches, gathered per row band in parallel.
-        let touched = self.touched_blocks(depth, k, pose, &valid, TOUCH_STRIDE);
+        let touched = self.touched_blocks(depth, k, pose, &valid, (w / TOUCH_SAMPLES_ACROSS).max(1));
         let new: Vec<BlockKey> = touched.iter().filter(|key| !self.index.contains_key(*key)).copied().collect();
         if self.blocks.len() + new.len() > self.config.max_blocks {
             return Err(Error::invalid(format!(
@@ -79,6 +79,7 @@ impl VoxelMap {
         let revision = self.revision;
         let cfg = &self.config;
         let (trunc, vs) = (cfg.truncation(), cfg.voxel_size);
+        let inv_trunc = 1.0 / trunc;
         let world_to_cam = pose.inverse();
         let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
         let tr = world_to_cam.translation.vector.cast::<f32>();
@@ -106,8 +107,9 @@ impl VoxelMap {
                             if c.z <= 1e-6 {
                                 continue;
                             }
+                            let iz = 1.0 / c.z;
                             let (Some(u), Some(v)) =
-                                (nearest_pixel(fx * c.x / c.z + cx, w), nearest_pixel(fy * c.y / c.z + cy, h))
+                                (nearest_pixel(fx * c.x * iz + cx, w), nearest_pixel(fy * c.y * iz + cy, h))
                             else {
                                 continue;
                             };
@@ -121,15 +123,16 @@ impl VoxelMap {
                                 continue; // behind the surface: unknown
                             }
                             let vi = voxel_index(x, y, z);
-                            let tsdf = (sdf / trunc).min(1.0);
+                            let tsdf = (sdf * inv_trunc).min(1.0);
                             let w_old = block.weight[vi];
                             let w_new = (w_old + 1.0).min(max_weight);
-                            block.tsdf[vi] = (block.tsdf[vi] * w_old + tsdf) / (w_old + 1.0);
+                            let inv = 1.0 / (w_old + 1.0);
+                            block.tsdf[vi] = (block.tsdf[vi] * w_old + tsdf) * inv;
                             if let Some(col) = color {
                                 if sdf < trunc {
                                     let rgb = &col[3 * pix..3 * pix + 3];
                                     for (acc, &c) in block.color[vi].iter_mut().zip(rgb) {
-                                        *acc = (*acc * w_old + c as f32) / (w_old + 1.0);
+                                        *acc = (*acc * w_old + c as f32) * inv;
                                     }
                                 }
                             }
