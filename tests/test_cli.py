@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
 import numpy as np
 
+from semlaps import _core
 from semlaps.datasets import open_dataset
 
 
@@ -45,8 +47,13 @@ def test_unwritable_output_is_one_clear_line(tmp_path):
     assert r.returncode == 1 and "at least one frame" in r.stderr
 
 
-def test_demo_runs(tmp_path):
-    r = semlaps("demo", "--frames", "3", "--out", str(tmp_path / "demo"))
+def test_demo_maps_the_scene(tmp_path):
+    out = tmp_path / "demo"
+    r = semlaps("demo", "--frames", "20", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "ground-truth mesh" in r.stdout
-    assert (tmp_path / "demo" / "meta.json").is_file()
+    m = re.search(r"oracle-label 3D mIoU ([0-9.]+)", r.stdout)
+    assert m and float(m.group(1)) > 90.0, r.stdout  # 96.6 measured over 60 frames
+    for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "meta.json"):
+        assert (out / name).is_file(), name
+    vmap = _core.VoxelMap.load(out / "map.semlaps")
+    assert vmap.frame_count == 20

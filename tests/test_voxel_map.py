@@ -224,3 +224,18 @@ def test_bad_input_is_refused_and_changes_nothing(walk):
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
         vmap.transfer_labels(np.zeros((3, 2), np.float32))
     assert vmap.revision == 1
+
+
+def test_strided_arrays_integrate_like_contiguous_ones(walk):
+    f = walk[10]
+    # Every other row and column of a twice-as-large image: a non-contiguous view.
+    big = np.zeros((2 * f.depth.shape[0], 2 * f.depth.shape[1]), np.float32)
+    big[::2, ::2] = f.depth
+    view = big[::2, ::2]
+    assert not view.flags.c_contiguous
+    a, b = _core.VoxelMap(), _core.VoxelMap()
+    a.integrate(f.depth, f.intrinsics, f.pose)
+    b.integrate(view, f.intrinsics, f.pose)
+    sa, sb = a.surface(), b.surface()
+    np.testing.assert_array_equal(sa["voxels"], sb["voxels"])
+    np.testing.assert_array_equal(sa["sdf"], sb["sdf"])

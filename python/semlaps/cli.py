@@ -9,6 +9,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .mapping import evaluate_on_mesh, integrate_sequence
+from .meshes import write_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
 
 
@@ -71,14 +73,29 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     seq = _synthesise(args, out)
-    print()
+    sx, sy, _ = seq.scene.size
+    print(f"\nDemo scene: {seq.scene.kind}, {sx:.1f} x {sy:.1f} m, {len(seq.scene.objects())} objects.")
+    # The networks are not wired in yet: the map fuses the scene's own labels (oracle).
+    start = time.perf_counter()
+    with tqdm(total=len(seq), desc="mapping (oracle labels)", unit="frame") as bar:
+        vmap = integrate_sequence(seq, oracle_labels=True, progress=bar.update)
+    took = time.perf_counter() - start
+    mesh = vmap.mesh(min_weight=2.0)
+    write_mesh(out / "mesh.ply", mesh, color_by="label")
+    write_mesh(out / "mesh_rgb.ply", mesh, color_by="rgb")
+    vmap.save(out / "map.semlaps")
+    gt = seq.scene.gt_mesh()
+    seen = seq.visible_vertices(gt["vertices"], every=5)
+    result, coverage = evaluate_on_mesh(vmap, gt["vertices"], gt["labels"], mask=seen)
+    print(f"map: {vmap.block_count} blocks, {len(mesh['faces'])} triangles, {1000 * took / len(seq):.1f} ms per frame")
     print(
-        f"Demo scene: {seq.scene.kind}, {seq.scene.size[0]:.1f} x {seq.scene.size[1]:.1f} m, "
-        f"{len(seq.scene.objects())} objects."
+        f"oracle-label 3D mIoU {100 * result.miou:.1f} (mAcc {100 * result.macc:.1f}) on the {100 * coverage:.0f} % "
+        "of the ground-truth mesh the walk saw"
     )
-    print("The mapping stages are not wired into the demo yet; look at what was generated:")
-    print(f"  frames (ScanNet layout): {out}/color, depth, pose, label-nyu40")
-    print(f"  ground-truth mesh:       {out / seq.gt_mesh_name()}  (open it in MeshLab)")
+    print("Look at:")
+    print(f"  labelled map mesh:  {out / 'mesh.ply'}  (class colours; {out / 'mesh_rgb.ply'} in colour)")
+    print(f"  ground-truth mesh:  {out / seq.gt_mesh_name()}")
+    print(f"  frames:             {out}/color, depth, pose, label-nyu40 (ScanNet layout)")
     return 0
 
 
@@ -91,9 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "demo",
-        help="generate the built-in demo scene and run what the pipeline has",
-        description="Generates a synthetic room (seed 0), renders a short walk through it and writes "
-        "the frames and the ground-truth mesh.",
+        help="generate the built-in demo scene and map it",
+        description="Generates a synthetic room (seed 0), renders a short walk through it, builds the "
+        "semantic voxel map from it (with the scene's own labels until the networks exist), writes the "
+        "labelled mesh and the frames, and scores the map against the ground-truth mesh.",
     )
     _add_synth_args(p, frames=60, width=320, height=240)
     p.add_argument("--out", default="semlaps-demo", help="output folder (default ./semlaps-demo)")

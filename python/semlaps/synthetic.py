@@ -88,6 +88,29 @@ class SyntheticSequence:
         labels = nyu40_to_scannet20(f.nyu40)
         return Frame(f.index, f.color, depth, self.intrinsics.copy(), f.pose, f.index / self.fps, labels)
 
+    def visible_vertices(self, vertices: np.ndarray, every: int = 1, tolerance: float = 0.005) -> np.ndarray:
+        """Mask of the `vertices` that at least one of every `every`-th frame sees (exact
+        depth within `tolerance` of the vertex's own). The ground-truth mesh also holds
+        surfaces no camera can see (the wall behind a picture, the floor under a bed);
+        scores over the seen vertices are what a scan of this walk can be judged on."""
+        seen = np.zeros(len(vertices), bool)
+        homo = np.hstack([np.asarray(vertices, np.float64), np.ones((len(vertices), 1))])
+        k = self.intrinsics
+        for i in range(0, len(self), every):
+            pose = self.poses[i]
+            depth = self.scene.render(pose, k, self.width, self.height)["depth"]
+            cam = homo @ np.linalg.inv(pose)[:3].T
+            z = cam[:, 2]
+            front = z > 0.05
+            zs = np.where(front, z, 1.0)
+            u = np.rint(k[0, 0] * cam[:, 0] / zs + k[0, 2]).astype(np.int64)
+            v = np.rint(k[1, 1] * cam[:, 1] / zs + k[1, 2]).astype(np.int64)
+            inside = front & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+            d = np.zeros(len(vertices), np.float32)
+            d[inside] = depth[v[inside], u[inside]]
+            seen |= inside & (d > 0) & (np.abs(d - z) < tolerance)
+        return seen
+
     def gt_mesh_name(self) -> str:
         return f"{self.name}_vh_clean_2.labels.ply"
 
