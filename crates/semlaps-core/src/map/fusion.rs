@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::{nearest_pixel, voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
+use super::{blocks_in_image_order, nearest_pixel, voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -100,12 +100,10 @@ impl VoxelMap {
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         // Pixel coordinates at the probability resolution (pixel centres at integers).
         let (sx, sy) = (probs.width as f32 / w as f32, probs.height as f32 / h as f32);
+        let ordered = blocks_in_image_order(&mut self.blocks, &self.keys, &selected, vs, &world_to_cam, k);
         let keys = &self.keys;
-        let results: Vec<(BlockKey, usize)> = self
-            .blocks
-            .par_iter_mut()
-            .enumerate()
-            .filter(|(i, _)| selected[*i])
+        let results: Vec<(BlockKey, usize)> = ordered
+            .into_par_iter()
             .filter_map(|(i, block)| {
                 let key = keys[i];
                 let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);

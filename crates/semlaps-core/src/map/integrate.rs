@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use super::{nearest_pixel, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
+use super::{blocks_in_image_order, nearest_pixel, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -85,12 +85,10 @@ impl VoxelMap {
         let tr = world_to_cam.translation.vector.cast::<f32>();
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         let max_weight = cfg.max_weight;
+        let ordered = blocks_in_image_order(&mut self.blocks, &self.keys, &selected, vs, &world_to_cam, k);
         let keys = &self.keys;
-        let changed: Vec<BlockKey> = self
-            .blocks
-            .par_iter_mut()
-            .enumerate()
-            .filter(|(i, _)| selected[*i])
+        let changed: Vec<BlockKey> = ordered
+            .into_par_iter()
             .filter_map(|(i, block)| {
                 let key = keys[i];
                 let origin = [key[0] as f32, key[1] as f32, key[2] as f32].map(|c| c * BLOCK_SIDE as f32);

@@ -239,6 +239,40 @@ impl VoxelMap {
     }
 }
 
+/// The selected blocks, mutable, ordered by where their centres project into the image
+/// (row-major). Workers then take contiguous runs of blocks that read nearby pixels, which
+/// keeps the image lookups in cache; in allocation order they miss it most of the time.
+pub(crate) fn blocks_in_image_order<'a>(
+    blocks: &'a mut [Box<Block>],
+    keys: &[BlockKey],
+    selected: &[bool],
+    voxel_size: f32,
+    world_to_cam: &nalgebra::Isometry3<f64>,
+    k: &crate::camera::Intrinsics,
+) -> Vec<(usize, &'a mut Box<Block>)> {
+    let half = BLOCK_SIDE as f64 / 2.0;
+    let mut out: Vec<(u64, usize, &'a mut Box<Block>)> = blocks
+        .iter_mut()
+        .enumerate()
+        .filter(|(i, _)| selected[*i])
+        .map(|(i, b)| {
+            let key = keys[i];
+            let centre = nalgebra::Point3::new(
+                (key[0] as f64 * BLOCK_SIDE as f64 + half) * voxel_size as f64,
+                (key[1] as f64 * BLOCK_SIDE as f64 + half) * voxel_size as f64,
+                (key[2] as f64 * BLOCK_SIDE as f64 + half) * voxel_size as f64,
+            );
+            let c = world_to_cam * centre;
+            let z = c.z.max(1e-3);
+            let u = (k.fx * c.x / z + k.cx).clamp(0.0, (k.width - 1) as f64) as u64;
+            let v = (k.fy * c.y / z + k.cy).clamp(0.0, (k.height - 1) as f64) as u64;
+            (v * k.width as u64 + u, i, b)
+        })
+        .collect();
+    out.sort_unstable_by_key(|e| (e.0, e.1));
+    out.into_iter().map(|(_, i, b)| (i, b)).collect()
+}
+
 impl std::fmt::Debug for VoxelMap {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("VoxelMap")
