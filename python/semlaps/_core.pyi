@@ -6,7 +6,18 @@ from typing import Any, final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SyntheticScene", "VoxelMap", "__version__", "apply_depth_noise", "write_mesh_ply"]
+__all__ = [
+    "SyntheticScene",
+    "VoxelMap",
+    "__version__",
+    "apply_depth_noise",
+    "felzenszwalb_mesh",
+    "felzenszwalb_voxels",
+    "qpos_mesh",
+    "qpos_voxels",
+    "segmentation_metrics",
+    "write_mesh_ply",
+]
 
 __version__: str
 
@@ -88,3 +99,41 @@ def write_mesh_ply(
 def apply_depth_noise(
     depth: NDArray[np.float32], incidence: NDArray[np.float32], sensor: str, seed: int = 0, frame: int = 0
 ) -> NDArray[np.uint16]: ...
+def qpos_mesh(
+    vertices: NDArray[np.float32],
+    faces: NDArray[np.int32],
+    expected_size: float = 60.0,
+    merge_rule: str = "global",
+    cleanup: bool = True,
+    knn: int = 20,
+    nu: float = 10.0,
+    eps: float = 1e-4,
+    min_size: int | None = None,
+) -> NDArray[np.uint32]: ...
+def qpos_voxels(
+    voxels: NDArray[np.int64],
+    centers: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    expected_size: float = 60.0,
+    merge_rule: str = "global",
+    cleanup: bool = True,
+    knn: int = 20,
+    nu: float = 10.0,
+    eps: float = 1e-4,
+    min_size: int | None = None,
+    connectivity: int = 26,
+) -> NDArray[np.uint32]: ...
+def felzenszwalb_mesh(
+    vertices: NDArray[np.float32], faces: NDArray[np.int32], k: float = 0.01, min_size: int = 20
+) -> NDArray[np.uint32]: ...
+def felzenszwalb_voxels(
+    voxels: NDArray[np.int64],
+    centers: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    k: float = 0.01,
+    min_size: int = 20,
+    connectivity: int = 26,
+) -> NDArray[np.uint32]: ...
+def segmentation_metrics(
+    segments: NDArray[np.uint32], truth: NDArray[np.uint32], classes: NDArray[np.uint32]
+) -> dict[str, float]: ...

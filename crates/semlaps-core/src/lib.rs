@@ -13,6 +13,7 @@ pub mod error;
 pub mod io;
 pub mod map;
 pub mod mesh;
+pub mod segment;
 pub mod synthetic;
 
 pub use error::{Error, Result};

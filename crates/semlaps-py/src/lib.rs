@@ -16,6 +16,7 @@ use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Sce
 use semlaps_core::Error;
 
 mod map;
+mod segment;
 
 pub(crate) fn to_py_err(e: Error) -> PyErr {
     match e {
@@ -237,6 +238,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<SyntheticScene>()?;
     m.add_class::<map::VoxelMap>()?;
     m.add_function(wrap_pyfunction!(map::write_mesh_ply, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::qpos_mesh, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::qpos_voxels, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::felzenszwalb_mesh, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::felzenszwalb_voxels, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::segmentation_metrics, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     Ok(())
 }

@@ -1,0 +1,185 @@
+//! The element graph QPOS and its baselines run on.
+
+use rustc_hash::FxHashMap;
+
+use crate::{Error, Result};
+
+/// Elements (positions and unit normals) and weighted undirected edges between them.
+#[derive(Clone, Debug, Default)]
+pub struct Graph {
+    pub positions: Vec<[f64; 3]>,
+    /// Unit normals; all zero where none could be computed (such edges weigh 1).
+    pub normals: Vec<[f64; 3]>,
+    /// (i, j, weight) with i < j, each pair once.
+    pub edges: Vec<(u32, u32, f64)>,
+}
+
+fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// Karpathy et al. 2013: d = 1 - n_i.n_j; convex edges ((x_j - x_i).n_j > 0) weigh d^2,
+/// concave ones d. Flat areas weigh 0, convex folds little, and concave creases (where
+/// objects usually meet) the most, so merging in weight order crosses them last.
+pub fn edge_weight(pi: &[f64; 3], ni: &[f64; 3], pj: &[f64; 3], nj: &[f64; 3]) -> f64 {
+    if dot(ni, ni) < 0.5 || dot(nj, nj) < 0.5 {
+        return 1.0;
+    }
+    let d = (1.0 - dot(ni, nj)).max(0.0);
+    if dot(&sub(pj, pi), nj) > 0.0 {
+        d * d
+    } else {
+        d
+    }
+}
+
+fn check_normals(normals: &[[f64; 3]]) -> Result<Vec<[f64; 3]>> {
+    normals
+        .iter()
+        .map(|n| {
+            if n.iter().any(|v| !v.is_finite()) {
+                return Ok([0.0; 3]); // documented: unknown normal, edges weigh 1
+            }
+            let len = dot(n, n).sqrt();
+            Ok(if len > 1e-9 { [n[0] / len, n[1] / len, n[2] / len] } else { [0.0; 3] })
+        })
+        .collect()
+}
+
+impl Graph {
+    fn with_edges(positions: Vec<[f64; 3]>, normals: Vec<[f64; 3]>, pairs: Vec<(u32, u32)>) -> Graph {
+        let edges = pairs
+            .into_iter()
+            .map(|(i, j)| {
+                let (a, b) = (i as usize, j as usize);
+                (i, j, edge_weight(&positions[a], &normals[a], &positions[b], &normals[b]))
+            })
+            .collect();
+        Graph { positions, normals, edges }
+    }
+
+    /// Surface voxels (integer coordinates, centres, normals): edges between voxels sharing
+    /// a face (`connectivity` 6) or also an edge or a corner (26). A one-voxel-thick surface
+    /// on a slanted plane is only 26-connected, so 6 leaves it in crumbs.
+    pub fn from_voxels(
+        voxels: &[[i64; 3]],
+        centers: &[[f64; 3]],
+        normals: &[[f64; 3]],
+        connectivity: u8,
+    ) -> Result<Graph> {
+        let offsets: Vec<[i64; 3]> = match connectivity {
+            6 => vec![[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            // The 13 neighbours that come after a voxel in lexicographic order: each pair once.
+            26 => (-1..=1i64)
+                .flat_map(|x| (-1..=1i64).flat_map(move |y| (-1..=1i64).map(move |z| [x, y, z])))
+                .filter(|o| *o > [0, 0, 0])
+                .collect(),
+            _ => return Err(Error::invalid(format!("connectivity must be 6 or 26, got {connectivity}"))),
+        };
+        if centers.len() != voxels.len() || normals.len() != voxels.len() {
+            return Err(Error::invalid("voxels, centers and normals must have one row per voxel"));
+        }
+        if centers.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::invalid("voxel centres must be finite"));
+        }
+        let mut index: FxHashMap<[i64; 3], u32> = FxHashMap::default();
+        for (i, v) in voxels.iter().enumerate() {
+            if index.insert(*v, i as u32).is_some() {
+                return Err(Error::invalid(format!("voxel {v:?} is listed twice")));
+            }
+        }
+        let mut pairs = Vec::with_capacity(voxels.len() * offsets.len());
+        for (i, v) in voxels.iter().enumerate() {
+            for o in &offsets {
+                if let Some(&j) = index.get(&[v[0] + o[0], v[1] + o[1], v[2] + o[2]]) {
+                    pairs.push(((i as u32).min(j), (i as u32).max(j)));
+                }
+            }
+        }
+        Ok(Graph::with_edges(centers.to_vec(), check_normals(normals)?, pairs))
+    }
+
+    /// A triangle mesh: vertices joined by face edges; vertex normals are the area-weighted
+    /// mean of the face normals. Degenerate faces add edges but no normal; faces naming a
+    /// missing vertex are an error; non-manifold meshes are fine (edges are just pairs).
+    pub fn from_mesh(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<Graph> {
+        let n = vertices.len();
+        if vertices.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::invalid("mesh vertices must be finite"));
+        }
+        if let Some(f) = faces.iter().find(|f| f.iter().any(|&i| i as usize >= n)) {
+            return Err(Error::invalid(format!("face {f:?} refers to a vertex beyond the {n} the mesh has")));
+        }
+        let mut normals = vec![[0.0f64; 3]; n];
+        let mut pairs = Vec::with_capacity(faces.len() * 3);
+        for f in faces {
+            let [a, b, c] = f.map(|i| vertices[i as usize]);
+            let (u, v) = (sub(&b, &a), sub(&c, &a));
+            // |u x v| = twice the area: summing raw cross products weights by area.
+            let cross = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            for &i in f {
+                for k in 0..3 {
+                    normals[i as usize][k] += cross[k];
+                }
+            }
+            for (p, q) in [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])] {
+                if p != q {
+                    pairs.push((p.min(q), p.max(q)));
+                }
+            }
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        Ok(Graph::with_edges(vertices.to_vec(), check_normals(&normals)?, pairs))
+    }
+
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// Edge indices sorted by ascending weight (ties by endpoints: deterministic).
+    pub fn sorted_edges(&self) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.edges.len()).collect();
+        order.sort_unstable_by(|&a, &b| {
+            let (ea, eb) = (&self.edges[a], &self.edges[b]);
+            ea.2.total_cmp(&eb.2).then((ea.0, ea.1).cmp(&(eb.0, eb.1)))
+        });
+        order
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_follow_karpathy() {
+        let up = [0.0, 0.0, 1.0];
+        let tilted = [0.0, (0.5f64).sqrt(), (0.5f64).sqrt()];
+        let d = 1.0 - (0.5f64).sqrt();
+        // j lies "above" i along n_j: convex -> d^2; below: concave -> d.
+        assert!((edge_weight(&[0.0; 3], &up, &[0.0, 1.0, 0.0], &tilted) - d * d).abs() < 1e-12);
+        assert!((edge_weight(&[0.0; 3], &up, &[0.0, -1.0, 0.0], &tilted) - d).abs() < 1e-12);
+        assert_eq!(edge_weight(&[0.0; 3], &up, &[1.0, 0.0, 0.0], &up), 0.0);
+        assert_eq!(edge_weight(&[0.0; 3], &[0.0; 3], &[1.0, 0.0, 0.0], &up), 1.0);
+    }
+
+    #[test]
+    fn mesh_graph_has_unique_edges_and_area_weighted_normals() {
+        let v = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]];
+        let g = Graph::from_mesh(&v, &[[0, 1, 2], [0, 2, 3], [0, 0, 1]]).unwrap();
+        assert_eq!(g.edges.len(), 5);
+        for n in &g.normals {
+            assert!((n[2] - 1.0).abs() < 1e-12);
+        }
+        assert!(Graph::from_mesh(&v, &[[0, 1, 9]]).is_err());
+    }
+}

@@ -1,0 +1,19 @@
+//! Over-segmentation of surfaces into segments likely to share a class.
+//!
+//! - [`graph`]: the element graph (surface voxels sharing a face, or mesh vertices
+//!   sharing an edge) with the edge weights of Karpathy et al. 2013;
+//! - [`stats`]: per-segment running sums that merge and un-merge in O(1);
+//! - [`qpos`]: quasi-planar over-segmentation (SeMLaPS): size-driven union-find merges
+//!   in edge-weight order, then a Mahalanobis + normal boundary clean-up;
+//! - [`felzenszwalb`]: the Felzenszwalb-Huttenlocher baseline on the same graph;
+//! - [`metrics`]: under- and over-segmentation errors against ground truth.
+
+pub mod felzenszwalb;
+pub mod graph;
+pub mod metrics;
+pub mod qpos;
+pub mod stats;
+mod union_find;
+
+pub use graph::Graph;
+pub use qpos::{MergeRule, QposConfig};

@@ -1,0 +1,274 @@
+//! Quasi-planar over-segmentation (QPOS, batch form).
+//!
+//! 1. Every element starts as its own segment; edges are visited by ascending weight and
+//!    their two segments merge when the merge rule says the segment sizes get closer to
+//!    the expected size `s` (the paper's global rule: the mean over segments of
+//!    |size - s| decreases; or a local rule on the two sizes alone).
+//! 2. Boundary clean-up: each element of a segment of at least `s` elements moves to the
+//!    segment, among the `knn` nearest segment centres, minimising
+//!    C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l) + nu (1 - |n_i . n_l|).
+//!    Only segments the element borders (one of its graph neighbours is in it) compete:
+//!    the step cleans boundaries, and without this rule elements jump to nearby segments
+//!    of other objects they do not touch (on synthetic rooms that raised OSE from 0 to 8 %).
+//! 3. Segments smaller than `min_size` merge into a neighbour across their cheapest edge.
+//!
+//! Deterministic for a given graph and configuration.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use super::stats::SegmentStats;
+use super::union_find::UnionFind;
+use super::Graph;
+use crate::{Error, Result};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MergeRule {
+    /// Merge when the mean over all segments of |size - s| decreases (the paper's rule).
+    Global,
+    /// Merge A and B when |n_A + n_B - s| < (|n_A - s| + |n_B - s|) / 2.
+    Local,
+}
+
+#[derive(Clone, Debug)]
+pub struct QposConfig {
+    /// Expected segment size in elements (paper: 60).
+    pub expected_size: f64,
+    pub merge_rule: MergeRule,
+    /// Run the boundary clean-up.
+    pub cleanup: bool,
+    /// Candidate segments per element in the clean-up.
+    pub knn: usize,
+    /// Weight of the normal term in the clean-up cost.
+    pub nu: f64,
+    /// Regularisation (m^2) added to segment covariances before inverting.
+    pub eps: f64,
+    /// Segments smaller than this are merged away; `None` means expected_size / 2.
+    pub min_size: Option<u32>,
+}
+
+impl Default for QposConfig {
+    fn default() -> Self {
+        QposConfig {
+            expected_size: 60.0,
+            merge_rule: MergeRule::Global,
+            cleanup: true,
+            knn: 20,
+            nu: 10.0,
+            eps: 1e-4,
+            min_size: None,
+        }
+    }
+}
+
+impl QposConfig {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.expected_size.is_finite() && self.expected_size >= 1.0) {
+            return Err(Error::invalid(format!(
+                "expected segment size must be at least 1, got {}",
+                self.expected_size
+            )));
+        }
+        if self.knn == 0 || !(self.nu.is_finite() && self.nu >= 0.0) || !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err(Error::invalid("clean-up needs knn >= 1, nu >= 0 and eps > 0"));
+        }
+        Ok(())
+    }
+
+    fn min_size(&self) -> u32 {
+        self.min_size.unwrap_or((self.expected_size / 2.0).floor() as u32)
+    }
+}
+
+/// Segment ids (0..S-1) of every element of `graph`.
+pub fn segment(graph: &Graph, cfg: &QposConfig) -> Result<Vec<u32>> {
+    cfg.validate()?;
+    if graph.is_empty() {
+        return Ok(Vec::new());
+    }
+    let order = graph.sorted_edges();
+    let labels = merge_by_size(graph, &order, cfg);
+    let labels = if cfg.cleanup { cleanup(graph, &labels, cfg) } else { labels };
+    Ok(merge_small(graph, &order, &labels, cfg.min_size()))
+}
+
+fn merge_by_size(graph: &Graph, order: &[usize], cfg: &QposConfig) -> Vec<u32> {
+    let s = cfg.expected_size;
+    let mut uf = UnionFind::new(graph.len());
+    let mut total: f64 = graph.len() as f64 * (1.0 - s).abs();
+    let mut segments = graph.len() as f64;
+    for &e in order {
+        let (i, j, _) = graph.edges[e];
+        let (a, b) = (uf.find(i), uf.find(j));
+        if a == b {
+            continue;
+        }
+        let (na, nb) = (uf.size(a) as f64, uf.size(b) as f64);
+        let before = (na - s).abs() + (nb - s).abs();
+        let after = (na + nb - s).abs();
+        let merge = match cfg.merge_rule {
+            MergeRule::Global => (total - before + after) / (segments - 1.0) < total / segments,
+            MergeRule::Local => after < before / 2.0,
+        };
+        if merge {
+            uf.union(a, b);
+            total += after - before;
+            segments -= 1.0;
+        }
+    }
+    uf.labels()
+}
+
+fn stats_of(graph: &Graph, labels: &[u32]) -> Vec<SegmentStats> {
+    let count = labels.iter().max().map_or(0, |&m| m as usize + 1);
+    let mut stats = vec![SegmentStats::default(); count];
+    for (i, &l) in labels.iter().enumerate() {
+        stats[l as usize].add(&graph.positions[i], &graph.normals[i]);
+    }
+    stats
+}
+
+fn cleanup(graph: &Graph, labels: &[u32], cfg: &QposConfig) -> Vec<u32> {
+    let stats = stats_of(graph, labels);
+    let centres: Vec<[f64; 3]> = stats.iter().map(|s| s.mean().into()).collect();
+    let inverse: Vec<Matrix3<f64>> = stats
+        .iter()
+        .map(|s| (s.covariance() + Matrix3::identity() * cfg.eps).try_inverse().unwrap_or_else(Matrix3::zeros))
+        .collect();
+    let normals: Vec<Vector3<f64>> = stats.iter().map(|s| s.normal()).collect();
+    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&centres);
+    let neighbours = adjacency(graph);
+    let k = std::num::NonZero::new(cfg.knn.min(stats.len())).expect("at least one segment");
+    let s = cfg.expected_size;
+    labels
+        .par_iter()
+        .enumerate()
+        .map(|(i, &l)| {
+            if (stats[l as usize].count as f64) < s {
+                return l;
+            }
+            let p = Vector3::from(graph.positions[i]);
+            let n = Vector3::from(graph.normals[i]);
+            let cost = |c: usize| {
+                let d = p - Vector3::from(centres[c]);
+                (d.transpose() * inverse[c] * d)[0] + cfg.nu * (1.0 - n.dot(&normals[c]).abs())
+            };
+            let nbr = &neighbours.1[neighbours.0[i] as usize..neighbours.0[i + 1] as usize];
+            if nbr.iter().all(|&j| labels[j as usize] == l) {
+                return l; // interior element
+            }
+            let mut best = (cost(l as usize), l);
+            for nn in tree.nearest_n::<SquaredEuclidean>(&graph.positions[i], k) {
+                let c = nn.item as usize;
+                if c as u32 == l || !nbr.iter().any(|&j| labels[j as usize] == c as u32) {
+                    continue;
+                }
+                let v = cost(c);
+                if v < best.0 || (v == best.0 && (c as u32) < best.1) {
+                    best = (v, c as u32);
+                }
+            }
+            best.1
+        })
+        .collect()
+}
+
+/// Neighbour lists in CSR form: element i's neighbours are `.1[.0[i]...0[i + 1]]`.
+fn adjacency(graph: &Graph) -> (Vec<u32>, Vec<u32>) {
+    let mut degree = vec![0u32; graph.len() + 1];
+    for &(i, j, _) in &graph.edges {
+        degree[i as usize + 1] += 1;
+        degree[j as usize + 1] += 1;
+    }
+    for k in 1..degree.len() {
+        degree[k] += degree[k - 1];
+    }
+    let mut fill = degree.clone();
+    let mut list = vec![0u32; graph.edges.len() * 2];
+    for &(i, j, _) in &graph.edges {
+        list[fill[i as usize] as usize] = j;
+        fill[i as usize] += 1;
+        list[fill[j as usize] as usize] = i;
+        fill[j as usize] += 1;
+    }
+    (degree, list)
+}
+
+fn merge_small(graph: &Graph, order: &[usize], labels: &[u32], min_size: u32) -> Vec<u32> {
+    // Start from the current segments as sets, then absorb the small ones across the cheapest edges.
+    let mut uf = UnionFind::new(graph.len());
+    let mut first = vec![u32::MAX; labels.iter().max().map_or(0, |&m| m as usize + 1)];
+    for (i, &l) in labels.iter().enumerate() {
+        let f = &mut first[l as usize];
+        if *f == u32::MAX {
+            *f = i as u32;
+        } else {
+            let (a, b) = (uf.find(*f), uf.find(i as u32));
+            if a != b {
+                uf.union(a, b);
+            }
+        }
+    }
+    for &e in order {
+        let (i, j, _) = graph.edges[e];
+        let (a, b) = (uf.find(i), uf.find(j));
+        if a != b && (uf.size(a) < min_size || uf.size(b) < min_size) {
+            uf.union(a, b);
+        }
+    }
+    uf.labels()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two perpendicular 20x20 grids of points meeting at an edge (a floor and a wall).
+    fn corner() -> (Graph, Vec<u32>) {
+        let mut voxels = Vec::new();
+        let mut centres = Vec::new();
+        let mut normals = Vec::new();
+        let mut truth = Vec::new();
+        for x in 0..20i64 {
+            for y in 0..20i64 {
+                voxels.push([x, y, 0]);
+                centres.push([x as f64 * 0.02, y as f64 * 0.02, 0.0]);
+                normals.push([0.0, 0.0, 1.0]);
+                truth.push(0);
+            }
+            for z in 1..20i64 {
+                voxels.push([x, 0, z]);
+                centres.push([x as f64 * 0.02, 0.0, z as f64 * 0.02]);
+                normals.push([0.0, 1.0, 0.0]);
+                truth.push(1);
+            }
+        }
+        (Graph::from_voxels(&voxels, &centres, &normals, 6).unwrap(), truth)
+    }
+
+    #[test]
+    fn segments_mostly_keep_to_one_plane_and_have_about_the_expected_size() {
+        let (g, truth) = corner();
+        for rule in [MergeRule::Global, MergeRule::Local] {
+            let labels = segment(&g, &QposConfig { merge_rule: rule, ..Default::default() }).unwrap();
+            let count = *labels.iter().max().unwrap() as usize + 1;
+            let mean = labels.len() as f64 / count as f64;
+            assert!((30.0..=120.0).contains(&mean), "{rule:?}: mean size {mean}");
+            // Size alone drives the merges, so a segment may cross the crease, but few
+            // elements end up in a segment whose majority lies on the other plane.
+            let m = super::super::metrics::evaluate(&labels, &truth, &truth.iter().map(|t| t + 1).collect::<Vec<_>>())
+                .unwrap();
+            assert!(m.mismatch < 0.05, "{rule:?}: mismatch {}", m.mismatch);
+            assert_eq!(labels, segment(&g, &QposConfig { merge_rule: rule, ..Default::default() }).unwrap());
+        }
+    }
+
+    #[test]
+    fn empty_graphs_and_bad_settings() {
+        assert!(segment(&Graph::default(), &QposConfig::default()).unwrap().is_empty());
+        let (g, _) = corner();
+        assert!(segment(&g, &QposConfig { expected_size: 0.0, ..Default::default() }).is_err());
+        assert!(segment(&g, &QposConfig { knn: 0, ..Default::default() }).is_err());
+    }
+}

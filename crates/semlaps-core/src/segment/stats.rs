@@ -1,0 +1,121 @@
+//! Running sums of a segment's elements: adding or removing an element, or merging two
+//! segments, is O(1), and the mean, covariance and normal follow from the sums.
+
+use nalgebra::{Matrix3, Vector3};
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SegmentStats {
+    pub count: u32,
+    pub sum_pos: [f64; 3],
+    /// Sums of x x^T: xx, xy, xz, yy, yz, zz.
+    pub sum_outer: [f64; 6],
+    pub sum_normal: [f64; 3],
+}
+
+impl SegmentStats {
+    pub fn of(p: &[f64; 3], n: &[f64; 3]) -> Self {
+        let mut s = SegmentStats::default();
+        s.add(p, n);
+        s
+    }
+
+    fn apply(&mut self, p: &[f64; 3], n: &[f64; 3], sign: f64) {
+        for k in 0..3 {
+            self.sum_pos[k] += sign * p[k];
+            self.sum_normal[k] += sign * n[k];
+        }
+        let o = [p[0] * p[0], p[0] * p[1], p[0] * p[2], p[1] * p[1], p[1] * p[2], p[2] * p[2]];
+        for (acc, v) in self.sum_outer.iter_mut().zip(o) {
+            *acc += sign * v;
+        }
+    }
+
+    pub fn add(&mut self, p: &[f64; 3], n: &[f64; 3]) {
+        self.count += 1;
+        self.apply(p, n, 1.0);
+    }
+
+    /// Removes an element that was added before.
+    pub fn remove(&mut self, p: &[f64; 3], n: &[f64; 3]) {
+        debug_assert!(self.count > 0);
+        self.count -= 1;
+        self.apply(p, n, -1.0);
+    }
+
+    pub fn merge(&mut self, o: &SegmentStats) {
+        self.count += o.count;
+        for k in 0..3 {
+            self.sum_pos[k] += o.sum_pos[k];
+            self.sum_normal[k] += o.sum_normal[k];
+        }
+        for (acc, v) in self.sum_outer.iter_mut().zip(o.sum_outer) {
+            *acc += v;
+        }
+    }
+
+    pub fn mean(&self) -> Vector3<f64> {
+        Vector3::from(self.sum_pos) / self.count.max(1) as f64
+    }
+
+    /// Population covariance of the positions.
+    pub fn covariance(&self) -> Matrix3<f64> {
+        let n = self.count.max(1) as f64;
+        let m = self.mean();
+        let o = self.sum_outer.map(|v| v / n);
+        Matrix3::new(o[0], o[1], o[2], o[1], o[3], o[4], o[2], o[4], o[5]) - m * m.transpose()
+    }
+
+    /// Unit mean normal (zero if the normals cancel out).
+    pub fn normal(&self) -> Vector3<f64> {
+        let n = Vector3::from(self.sum_normal);
+        let len = n.norm();
+        if len > 1e-12 {
+            n / len
+        } else {
+            Vector3::zeros()
+        }
+    }
+
+    /// Equality up to floating-point rounding (sums recomputed in another order differ slightly).
+    pub fn approx_eq(&self, o: &SegmentStats, tol: f64) -> bool {
+        let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol * (1.0 + x.abs()));
+        self.count == o.count
+            && close(&self.sum_pos, &o.sum_pos)
+            && close(&self.sum_outer, &o.sum_outer)
+            && close(&self.sum_normal, &o.sum_normal)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn merge_and_unmerge_equal_recomputation() {
+        let pts: Vec<[f64; 3]> = (0..50).map(|i| [i as f64 * 0.1, (i * 7 % 13) as f64 * 0.05, 1.0]).collect();
+        let up = [0.0, 0.0, 1.0];
+        let (mut a, mut b) = (SegmentStats::default(), SegmentStats::default());
+        for (i, p) in pts.iter().enumerate() {
+            if i % 3 == 0 {
+                a.add(p, &up)
+            } else {
+                b.add(p, &up)
+            }
+        }
+        let mut all = a;
+        all.merge(&b);
+        let mut direct = SegmentStats::default();
+        pts.iter().for_each(|p| direct.add(p, &up));
+        assert!(all.approx_eq(&direct, 1e-12));
+        // Un-merge b element by element: back to a.
+        for (i, p) in pts.iter().enumerate() {
+            if i % 3 != 0 {
+                all.remove(p, &up);
+            }
+        }
+        assert!(all.approx_eq(&a, 1e-9));
+        // A plane z = 1 has zero variance along z and normal +z.
+        assert!(direct.covariance()[(2, 2)].abs() < 1e-12);
+        assert!((direct.normal() - Vector3::z()).norm() < 1e-12);
+    }
+}
