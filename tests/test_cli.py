@@ -57,3 +57,22 @@ def test_demo_maps_the_scene(tmp_path):
         assert (out / name).is_file(), name
     vmap = _core.VoxelMap.load(out / "map.semlaps")
     assert vmap.frame_count == 20
+
+
+def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):
+    import json
+
+    mesh = tmp_path / "room_vh_clean_2.labels.ply"
+    _core.SyntheticScene(4, "bedroom", False).write_gt_mesh(mesh, max_edge=0.05)
+    r = semlaps("oseg", str(mesh), "--size", "60")
+    assert r.returncode == 0, r.stderr
+    segs = json.loads((tmp_path / "room_vh_clean_2.qpos.segs.json").read_text())
+    n_vertices = _core.SyntheticScene(4, "bedroom", False).gt_mesh(0.05)["vertices"].shape[0]
+    assert len(segs["segIndices"]) == n_vertices
+    ose = float(re.search(r"OSE ([0-9.]+) %", r.stdout).group(1))
+    assert ose < 1.0, r.stdout
+    r = semlaps("oseg", str(tmp_path / "missing.ply"))
+    assert r.returncode == 1 and "file not found" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "bad.ply").write_text("not a ply")
+    r = semlaps("oseg", str(tmp_path / "bad.ply"))
+    assert r.returncode == 1 and "not a readable triangle mesh" in r.stderr

@@ -13,6 +13,7 @@ __all__ = [
     "apply_depth_noise",
     "felzenszwalb_mesh",
     "felzenszwalb_voxels",
+    "label_components",
     "qpos_mesh",
     "qpos_voxels",
     "segmentation_metrics",
@@ -137,3 +138,4 @@ def felzenszwalb_voxels(
 def segmentation_metrics(
     segments: NDArray[np.uint32], truth: NDArray[np.uint32], classes: NDArray[np.uint32]
 ) -> dict[str, float]: ...
+def label_components(faces: NDArray[np.int32], classes: NDArray[np.uint32]) -> NDArray[np.uint32]: ...

@@ -99,6 +99,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_oseg(args: argparse.Namespace) -> int:
+    from .segmentation import MeshError, read_mesh, score, segment_mesh, write_segs_json
+
+    try:
+        mesh = read_mesh(args.mesh)
+        start = time.perf_counter()
+        segments = segment_mesh(mesh, args.method, args.size)
+    except (MeshError, ValueError) as e:
+        raise CliError(str(e)) from e
+    took = time.perf_counter() - start
+    name = Path(args.mesh).name.split(".")[0]
+    out = Path(args.out) if args.out else Path(args.mesh).with_name(f"{name}.{args.method}.segs.json")
+    try:
+        write_segs_json(out, segments, name, {"method": args.method, "size": args.size})
+    except OSError as e:
+        raise CliError(f"cannot write {out}: {e.strerror}") from e
+    n = int(segments.max()) + 1 if len(segments) else 0
+    print(f"{args.method}: {n} segments over {len(segments)} vertices in {1000 * took:.0f} ms -> {out}")
+    metrics = score(mesh, segments)
+    if metrics is not None:
+        print(
+            f"mean size {metrics['mean_size']:.1f} (std {metrics['std_size']:.1f}), "
+            f"USE {100 * metrics['use']:.1f} %, OSE {100 * metrics['ose']:.1f} %, "
+            f"mismatched {100 * metrics['mismatch']:.1f} %"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="semlaps",
@@ -128,6 +156,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_synth_args(p, frames=300, width=640, height=480)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser(
+        "oseg",
+        help="over-segment a mesh (QPOS or Felzenszwalb) and score it",
+        description="Over-segments a triangle mesh PLY and writes a ScanNet-style segs.json (segIndices). "
+        "When the mesh has a per-vertex NYU40 'label' (ScanNet's *_vh_clean_2.labels.ply, or the "
+        "generator's ground truth), prints the segment statistics, USE, OSE and the mismatched share.",
+    )
+    p.add_argument("mesh", help="triangle mesh (.ply)")
+    p.add_argument("--method", choices=("qpos", "felzenszwalb"), default="qpos", help="default qpos")
+    p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
+    p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
+    p.set_defaults(func=cmd_oseg)
     return parser
 
 

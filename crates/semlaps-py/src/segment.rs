@@ -162,3 +162,25 @@ pub fn segmentation_metrics<'py>(
     d.set_item("mismatch", m.mismatch)?;
     Ok(d)
 }
+
+/// Connected components of equal class over a mesh's face edges: ground-truth segments
+/// for meshes without instance ids.
+#[pyfunction]
+pub fn label_components<'py>(
+    py: Python<'py>,
+    faces: PyReadonlyArray2<'py, i32>,
+    classes: PyReadonlyArray1<'py, u32>,
+) -> PyResult<Bound<'py, PyArray1<u32>>> {
+    let f = faces.as_array();
+    if f.shape()[1] != 3 || f.iter().any(|&i| i < 0) {
+        return Err(PyValueError::new_err("faces must have shape (M, 3) with non-negative indices"));
+    }
+    let c = classes.as_array().to_vec();
+    let edges: Vec<(u32, u32)> = f
+        .rows()
+        .into_iter()
+        .flat_map(|r| [(r[0] as u32, r[1] as u32), (r[1] as u32, r[2] as u32), (r[2] as u32, r[0] as u32)])
+        .collect();
+    let ids = run(py, || metrics::label_components(c.len(), edges.into_iter(), &c))?;
+    Ok(Array1::from_vec(ids).into_pyarray(py))
+}

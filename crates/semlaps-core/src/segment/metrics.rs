@@ -10,6 +10,8 @@
 
 use rustc_hash::FxHashMap;
 
+use super::union_find::UnionFind;
+
 use crate::{Error, Result};
 
 #[derive(Clone, Debug, Default)]
@@ -88,6 +90,27 @@ pub fn evaluate(segments: &[u32], truth: &[u32], classes: &[u32]) -> Result<Segm
     })
 }
 
+/// Ground-truth segments where no instances are known: connected components (over the
+/// given edges) of elements with equal class.
+pub fn label_components(count: usize, edges: impl Iterator<Item = (u32, u32)>, classes: &[u32]) -> Result<Vec<u32>> {
+    if classes.len() != count {
+        return Err(Error::invalid("classes need one entry per element"));
+    }
+    let mut uf = UnionFind::new(count);
+    for (i, j) in edges {
+        if i as usize >= count || j as usize >= count {
+            return Err(Error::invalid(format!("edge ({i}, {j}) refers to an element beyond {count}")));
+        }
+        if classes[i as usize] == classes[j as usize] {
+            let (a, b) = (uf.find(i), uf.find(j));
+            if a != b {
+                uf.union(a, b);
+            }
+        }
+    }
+    Ok(uf.labels())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -106,5 +129,12 @@ mod tests {
         assert!((m.mismatch - 1.0 / 8.0).abs() < 1e-12);
         assert_eq!(m.segments, 3);
         assert!(evaluate(&segments, &truth, &classes[..3]).is_err());
+    }
+
+    #[test]
+    fn components_split_equal_classes_that_do_not_touch() {
+        // A path 0-1-2-3 with classes 5 5 6 5: element 3 is its own component.
+        let c = label_components(4, [(0, 1), (1, 2), (2, 3)].into_iter(), &[5, 5, 6, 5]).unwrap();
+        assert_eq!(c, vec![0, 0, 1, 2]);
     }
 }
