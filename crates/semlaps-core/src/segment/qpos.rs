@@ -5,16 +5,17 @@
 //!    the expected size `s` (the paper's global rule: the mean over segments of
 //!    |size - s| decreases; or a local rule on the two sizes alone).
 //! 2. Boundary clean-up: each element of a segment of at least `s` elements moves to the
-//!    segment, among the `knn` nearest segment centres, minimising
-//!    C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l) + nu (1 - |n_i . n_l|).
-//!    Only segments the element borders (one of its graph neighbours is in it) compete:
-//!    the step cleans boundaries, and without this rule elements jump to nearby segments
-//!    of other objects they do not touch (on synthetic rooms that raised OSE from 0 to 8 %).
+//!    segment minimising C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l)
+//!    + nu (1 - |n_i . n_l|) among its own and the segments it borders (one of its graph
+//!    neighbours is in them). The paper takes the candidates from a KD-tree of segment
+//!    centres (k nearest); letting any nearby segment compete made elements jump to
+//!    segments of other objects they do not touch (on synthetic rooms OSE rose from 0 to
+//!    8 %), and once only bordering segments may win, the graph lists them exactly and
+//!    the KD-tree query, which took two thirds of the time, adds nothing.
 //! 3. Segments smaller than `min_size` merge into a neighbour across their cheapest edge.
 //!
 //! Deterministic for a given graph and configuration.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -38,8 +39,6 @@ pub struct QposConfig {
     pub merge_rule: MergeRule,
     /// Run the boundary clean-up.
     pub cleanup: bool,
-    /// Candidate segments per element in the clean-up.
-    pub knn: usize,
     /// Weight of the normal term in the clean-up cost.
     pub nu: f64,
     /// Regularisation (m^2) added to segment covariances before inverting.
@@ -54,7 +53,6 @@ impl Default for QposConfig {
             expected_size: 60.0,
             merge_rule: MergeRule::Global,
             cleanup: true,
-            knn: 20,
             nu: 10.0,
             eps: 1e-4,
             min_size: None,
@@ -70,8 +68,8 @@ impl QposConfig {
                 self.expected_size
             )));
         }
-        if self.knn == 0 || !(self.nu.is_finite() && self.nu >= 0.0) || !(self.eps.is_finite() && self.eps > 0.0) {
-            return Err(Error::invalid("clean-up needs knn >= 1, nu >= 0 and eps > 0"));
+        if !(self.nu.is_finite() && self.nu >= 0.0) || !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err(Error::invalid("clean-up needs nu >= 0 and eps > 0"));
         }
         Ok(())
     }
@@ -137,9 +135,7 @@ fn cleanup(graph: &Graph, labels: &[u32], cfg: &QposConfig) -> Vec<u32> {
         .map(|s| (s.covariance() + Matrix3::identity() * cfg.eps).try_inverse().unwrap_or_else(Matrix3::zeros))
         .collect();
     let normals: Vec<Vector3<f64>> = stats.iter().map(|s| s.normal()).collect();
-    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&centres);
     let neighbours = adjacency(graph);
-    let k = std::num::NonZero::new(cfg.knn.min(stats.len())).expect("at least one segment");
     let s = cfg.expected_size;
     labels
         .par_iter()
@@ -159,14 +155,14 @@ fn cleanup(graph: &Graph, labels: &[u32], cfg: &QposConfig) -> Vec<u32> {
                 return l; // interior element
             }
             let mut best = (cost(l as usize), l);
-            for nn in tree.nearest_n::<SquaredEuclidean>(&graph.positions[i], k) {
-                let c = nn.item as usize;
-                if c as u32 == l || !nbr.iter().any(|&j| labels[j as usize] == c as u32) {
+            for &j in nbr {
+                let c = labels[j as usize];
+                if c == l {
                     continue;
                 }
-                let v = cost(c);
-                if v < best.0 || (v == best.0 && (c as u32) < best.1) {
-                    best = (v, c as u32);
+                let v = cost(c as usize);
+                if v < best.0 || (v == best.0 && c < best.1) {
+                    best = (v, c);
                 }
             }
             best.1
@@ -269,6 +265,6 @@ mod tests {
         assert!(segment(&Graph::default(), &QposConfig::default()).unwrap().is_empty());
         let (g, _) = corner();
         assert!(segment(&g, &QposConfig { expected_size: 0.0, ..Default::default() }).is_err());
-        assert!(segment(&g, &QposConfig { knn: 0, ..Default::default() }).is_err());
+        assert!(segment(&g, &QposConfig { eps: 0.0, ..Default::default() }).is_err());
     }
 }
