@@ -5,8 +5,8 @@
 //!    the expected size `s` (the paper's global rule: the mean over segments of
 //!    |size - s| decreases; or a local rule on the two sizes alone).
 //! 2. Boundary clean-up: each element of a segment of at least `s` elements moves to the
-//!    segment minimising C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l)
-//!    + nu (1 - |n_i . n_l|) among its own and the segments it borders (one of its graph
+//!    segment minimising C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l) plus
+//!    nu (1 - |n_i . n_l|), among its own and the segments it borders (one of its graph
 //!    neighbours is in them). The paper takes the candidates from a KD-tree of segment
 //!    centres (k nearest); letting any nearby segment compete made elements jump to
 //!    segments of other objects they do not touch (on synthetic rooms OSE rose from 0 to
