@@ -68,7 +68,7 @@ impl QposConfig {
                 self.expected_size
             )));
         }
-        if !(self.nu.is_finite() && self.nu >= 0.0) || !(self.eps.is_finite() && self.eps > 0.0) {
+        if !(self.nu.is_finite() && self.nu >= 0.0 && self.eps.is_finite() && self.eps > 0.0) {
             return Err(Error::invalid("clean-up needs nu >= 0 and eps > 0"));
         }
         Ok(())
