@@ -97,3 +97,32 @@ def test_bad_inputs_are_refused():
     assert len(seg) == 2
     with pytest.raises(ValueError, match="one entry per element"):
         _core.segmentation_metrics(np.zeros(3, np.uint32), np.zeros(2, np.uint32), np.zeros(3, np.uint32))
+
+
+def test_segment_table_matches_a_recomputation(room):
+    (voxels, centers, normals), truth, classes = room
+    seg = _core.qpos_voxels(voxels, centers, normals)
+    colors = np.random.default_rng(1).integers(0, 256, size=(len(seg), 3), dtype=np.uint8)
+    probs = np.random.default_rng(2).dirichlet(np.ones(21), size=len(seg)).astype(np.float32)
+    t = _core.segment_table_voxels(voxels, centers, normals, colors, seg, probs, k=16)
+    s = seg.max() + 1
+    assert t["counts"].sum() == len(seg) and t["knn"].shape == (s, 16)
+    for j in (0, s // 2, s - 1):
+        members = seg == j
+        p = centers[members].astype(np.float64)
+        np.testing.assert_allclose(t["centroids"][j], p.mean(axis=0), atol=1e-5)
+        np.testing.assert_allclose(t["covariances"][j], np.cov(p.T, bias=True), atol=1e-6)
+        np.testing.assert_allclose(t["colors"][j], colors[members].mean(axis=0), rtol=1e-5)
+        np.testing.assert_allclose(t["probs"][j], probs[members].mean(axis=0), atol=1e-5)
+        n = normals[members].sum(axis=0)
+        np.testing.assert_allclose(t["normals"][j], n / np.linalg.norm(n), atol=1e-5)
+    # Self first, then the nearest others by centroid distance.
+    assert np.array_equal(t["knn"][:, 0], np.arange(s))
+    d = np.linalg.norm(t["centroids"][t["knn"]] - t["centroids"][:, None], axis=2)
+    assert (np.diff(d, axis=1) >= -1e-6).all()
+    brute = np.argsort(np.linalg.norm(t["centroids"] - t["centroids"][5], axis=1), kind="stable")[:16]
+    assert set(brute) == set(t["knn"][5])
+    a, b = t["adjacency"].T
+    assert (a < b).all() and len(t["adjacency"]) > s
+    with pytest.raises(ValueError, match="segments"):
+        _core.segment_table_voxels(voxels, centers, normals, colors, seg, k=int(s) + 1)

@@ -16,6 +16,8 @@ __all__ = [
     "label_components",
     "qpos_mesh",
     "qpos_voxels",
+    "segment_table_mesh",
+    "segment_table_voxels",
     "segmentation_metrics",
     "write_mesh_ply",
 ]
@@ -137,3 +139,21 @@ def segmentation_metrics(
     segments: NDArray[np.uint32], truth: NDArray[np.uint32], classes: NDArray[np.uint32]
 ) -> dict[str, float]: ...
 def label_components(faces: NDArray[np.int32], classes: NDArray[np.uint32]) -> NDArray[np.uint32]: ...
+def segment_table_voxels(
+    voxels: NDArray[np.int64],
+    centers: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    colors: NDArray[np.uint8],
+    segments: NDArray[np.uint32],
+    probs: NDArray[np.float32] | None = None,
+    k: int = 64,
+    connectivity: int = 26,
+) -> dict[str, NDArray[Any]]: ...
+def segment_table_mesh(
+    vertices: NDArray[np.float32],
+    faces: NDArray[np.int32],
+    colors: NDArray[np.uint8],
+    segments: NDArray[np.uint32],
+    probs: NDArray[np.float32] | None = None,
+    k: int = 64,
+) -> dict[str, NDArray[Any]]: ...

@@ -1,12 +1,12 @@
 //! Over-segmentation functions (QPOS, Felzenszwalb) and their metrics.
 
-use numpy::ndarray::Array1;
+use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use semlaps_core::segment::{felzenszwalb, metrics, qpos, Graph, MergeRule, QposConfig};
+use semlaps_core::segment::{felzenszwalb, metrics, qpos, table, Graph, MergeRule, QposConfig};
 
 use crate::run;
 
@@ -180,4 +180,91 @@ pub fn label_components<'py>(
         .collect();
     let ids = run(py, || metrics::label_components(c.len(), edges.into_iter(), &c))?;
     Ok(Array1::from_vec(ids).into_pyarray(py))
+}
+
+fn table_dict<'py>(py: Python<'py>, t: table::SegmentTable) -> PyResult<Bound<'py, PyDict>> {
+    let s = t.counts.len();
+    let f32s = |v: Vec<f64>, cols: usize| Array2::from_shape_vec((s, cols), v.into_iter().map(|x| x as f32).collect());
+    let err = |e: numpy::ndarray::ShapeError| PyValueError::new_err(e.to_string());
+    let d = PyDict::new(py);
+    d.set_item("counts", Array1::from_vec(t.counts).into_pyarray(py))?;
+    d.set_item("centroids", f32s(t.centroids.concat(), 3).map_err(err)?.into_pyarray(py))?;
+    d.set_item(
+        "covariances",
+        f32s(t.covariances.concat(), 9).map_err(err)?.into_shape_with_order((s, 3, 3)).map_err(err)?.into_pyarray(py),
+    )?;
+    d.set_item("normals", f32s(t.normals.concat(), 3).map_err(err)?.into_pyarray(py))?;
+    d.set_item("colors", f32s(t.colors.concat(), 3).map_err(err)?.into_pyarray(py))?;
+    if t.classes > 0 {
+        d.set_item("probs", f32s(t.probs, t.classes).map_err(err)?.into_pyarray(py))?;
+    }
+    let knn: Vec<i32> = t.knn.into_iter().map(|i| i as i32).collect();
+    d.set_item("knn", Array2::from_shape_vec((s, t.k), knn).map_err(err)?.into_pyarray(py))?;
+    let adj: Vec<i32> = t.adjacency.iter().flat_map(|&(a, b)| [a as i32, b as i32]).collect();
+    d.set_item("adjacency", Array2::from_shape_vec((t.adjacency.len(), 2), adj).map_err(err)?.into_pyarray(py))?;
+    Ok(d)
+}
+
+fn colours_and_probs(
+    colors: &PyReadonlyArray2<'_, u8>,
+    probs: &Option<PyReadonlyArray2<'_, f32>>,
+) -> PyResult<(Vec<[f64; 3]>, Vec<f32>, usize)> {
+    let c = colors.as_array();
+    if c.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!("colors must have shape (N, 3), got {:?}", c.shape())));
+    }
+    let colours = c.rows().into_iter().map(|r| [r[0] as f64, r[1] as f64, r[2] as f64]).collect();
+    let (p, classes) = match probs {
+        None => (Vec::new(), 0),
+        Some(p) => {
+            let a = p.as_array();
+            (a.iter().copied().collect(), a.shape()[1])
+        }
+    };
+    Ok((colours, p, classes))
+}
+
+/// Per-segment table of surface-voxel segments: `counts` (S,), `centroids` (S, 3),
+/// `covariances` (S, 3, 3), `normals` (S, 3), `colors` (S, 3) mean 0..255, `probs`
+/// (S, C) mean class probabilities when given, `knn` (S, k) int32 nearest segments by
+/// centroid (self first), `adjacency` (A, 2) int32 segment pairs that touch.
+#[pyfunction]
+#[pyo3(signature = (voxels, centers, normals, colors, segments, probs=None, k=64, connectivity=26))]
+#[allow(clippy::too_many_arguments)]
+pub fn segment_table_voxels<'py>(
+    py: Python<'py>,
+    voxels: PyReadonlyArray2<'py, i64>,
+    centers: PyReadonlyArray2<'py, f32>,
+    normals: PyReadonlyArray2<'py, f32>,
+    colors: PyReadonlyArray2<'py, u8>,
+    segments: PyReadonlyArray1<'py, u32>,
+    probs: Option<PyReadonlyArray2<'py, f32>>,
+    k: usize,
+    connectivity: u8,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
+    let (colours, p, classes) = colours_and_probs(&colors, &probs)?;
+    let labels = segments.as_array().to_vec();
+    let t =
+        run(py, || table::build(&Graph::from_voxels(&vox, &c, &n, connectivity)?, &labels, &colours, &p, classes, k))?;
+    table_dict(py, t)
+}
+
+/// The same table for segments of mesh vertices.
+#[pyfunction]
+#[pyo3(signature = (vertices, faces, colors, segments, probs=None, k=64))]
+pub fn segment_table_mesh<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<'py, f32>,
+    faces: PyReadonlyArray2<'py, i32>,
+    colors: PyReadonlyArray2<'py, u8>,
+    segments: PyReadonlyArray1<'py, u32>,
+    probs: Option<PyReadonlyArray2<'py, f32>>,
+    k: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (v, f) = mesh_graph(&vertices, &faces)?;
+    let (colours, p, classes) = colours_and_probs(&colors, &probs)?;
+    let labels = segments.as_array().to_vec();
+    let t = run(py, || table::build(&Graph::from_mesh(&v, &f)?, &labels, &colours, &p, classes, k))?;
+    table_dict(py, t)
 }

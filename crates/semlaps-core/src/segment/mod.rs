@@ -13,6 +13,7 @@ pub mod graph;
 pub mod metrics;
 pub mod qpos;
 pub mod stats;
+pub mod table;
 mod union_find;
 
 pub use graph::Graph;

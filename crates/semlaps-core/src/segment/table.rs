@@ -1,0 +1,129 @@
+//! Segments as data for the segment network: per-segment statistics, the K nearest
+//! segments by centroid (self first) and which segments touch in the element graph.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rustc_hash::FxHashSet;
+
+use super::stats::SegmentStats;
+use super::Graph;
+use crate::{Error, Result};
+
+#[derive(Clone, Debug, Default)]
+pub struct SegmentTable {
+    pub counts: Vec<u32>,
+    pub centroids: Vec<[f64; 3]>,
+    /// Row-major 3x3 covariance per segment.
+    pub covariances: Vec<[f64; 9]>,
+    pub normals: Vec<[f64; 3]>,
+    /// Mean colour, 0..255.
+    pub colors: Vec<[f64; 3]>,
+    /// Mean class probabilities, `classes` per segment (empty when none were given).
+    pub probs: Vec<f64>,
+    pub classes: usize,
+    /// `k` neighbour ids per segment, nearest first, the segment itself in column 0.
+    pub knn: Vec<u32>,
+    pub k: usize,
+    /// Pairs (a, b), a < b, of segments joined by at least one graph edge.
+    pub adjacency: Vec<(u32, u32)>,
+}
+
+/// The table of segments `labels` (ids 0..S-1 over the elements of `graph`), with element
+/// colours and optional class probabilities (`classes` per element). `k` larger than the
+/// number of segments is an error.
+pub fn build(
+    graph: &Graph,
+    labels: &[u32],
+    colors: &[[f64; 3]],
+    probs: &[f32],
+    classes: usize,
+    k: usize,
+) -> Result<SegmentTable> {
+    let n = graph.len();
+    if labels.len() != n || colors.len() != n {
+        return Err(Error::invalid("labels and colours need one entry per element"));
+    }
+    if classes > 0 && probs.len() != n * classes {
+        return Err(Error::invalid(format!("probabilities hold {} values, expected {n} x {classes}", probs.len())));
+    }
+    let segments = labels.iter().max().map_or(0, |&m| m as usize + 1);
+    if segments == 0 {
+        return Err(Error::invalid("no segments (empty input)"));
+    }
+    if k == 0 || k > segments {
+        return Err(Error::invalid(format!("k = {k} neighbours asked for, but there are {segments} segments")));
+    }
+    let mut stats = vec![SegmentStats::default(); segments];
+    let mut colour_sum = vec![[0.0f64; 3]; segments];
+    let mut prob_sum = vec![0.0f64; segments * classes];
+    for (i, &l) in labels.iter().enumerate() {
+        let l = l as usize;
+        stats[l].add(&graph.positions[i], &graph.normals[i]);
+        for c in 0..3 {
+            colour_sum[l][c] += colors[i][c];
+        }
+        for c in 0..classes {
+            prob_sum[l * classes + c] += probs[i * classes + c] as f64;
+        }
+    }
+    if let Some(empty) = stats.iter().position(|s| s.count == 0) {
+        return Err(Error::invalid(format!("segment ids must be 0..S-1 without gaps; {empty} has no element")));
+    }
+    let mut t = SegmentTable { classes, k, ..Default::default() };
+    for (l, s) in stats.iter().enumerate() {
+        let count = s.count as f64;
+        t.counts.push(s.count);
+        t.centroids.push(s.mean().into());
+        let cov = s.covariance();
+        t.covariances.push(std::array::from_fn(|i| cov[(i / 3, i % 3)]));
+        t.normals.push(s.normal().into());
+        t.colors.push(colour_sum[l].map(|c| c / count));
+        t.probs.extend(prob_sum[l * classes..(l + 1) * classes].iter().map(|p| p / count));
+    }
+    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&t.centroids);
+    let kk = std::num::NonZero::new(k).expect("k > 0");
+    for (l, c) in t.centroids.iter().enumerate() {
+        t.knn.push(l as u32);
+        let others = tree.nearest_n::<SquaredEuclidean>(c, kk);
+        t.knn.extend(others.iter().map(|nn| nn.item as u32).filter(|&j| j != l as u32).take(k - 1));
+        // Coincident centroids may crowd the segment itself out of the k results.
+        while t.knn.len() < (l + 1) * k {
+            t.knn.push(l as u32);
+        }
+    }
+    let mut adjacent: FxHashSet<(u32, u32)> = FxHashSet::default();
+    for &(i, j, _) in &graph.edges {
+        let (a, b) = (labels[i as usize], labels[j as usize]);
+        if a != b {
+            adjacent.insert((a.min(b), a.max(b)));
+        }
+    }
+    t.adjacency = adjacent.into_iter().collect();
+    t.adjacency.sort_unstable();
+    Ok(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_of_two_segments_on_a_line() {
+        // Four voxels in a row: segments {0, 1} and {2, 3}.
+        let voxels = [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]];
+        let centres = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]];
+        let up = [[0.0, 0.0, 1.0]; 4];
+        let g = Graph::from_voxels(&voxels, &centres, &up, 6).unwrap();
+        let colours = [[0.0, 0.0, 0.0], [10.0, 20.0, 30.0], [100.0, 100.0, 100.0], [200.0, 200.0, 200.0]];
+        let probs = [1.0f32, 0.0, 0.5, 0.5, 0.0, 1.0, 0.0, 1.0];
+        let t = build(&g, &[0, 0, 1, 1], &colours, &probs, 2, 2).unwrap();
+        assert_eq!(t.counts, vec![2, 2]);
+        assert_eq!(t.centroids, vec![[0.5, 0.0, 0.0], [2.5, 0.0, 0.0]]);
+        assert!((t.covariances[0][0] - 0.25).abs() < 1e-12 && t.covariances[0][4].abs() < 1e-12);
+        assert_eq!(t.colors[0], [5.0, 10.0, 15.0]);
+        assert_eq!(t.probs, vec![0.75, 0.25, 0.0, 1.0]);
+        assert_eq!(t.knn, vec![0, 1, 1, 0]);
+        assert_eq!(t.adjacency, vec![(0, 1)]);
+        assert!(build(&g, &[0, 0, 1, 1], &colours, &probs, 2, 3).unwrap_err().to_string().contains("2 segments"));
+        assert!(build(&g, &[0, 0, 2, 2], &colours, &probs, 2, 1).is_err(), "gap in ids");
+    }
+}
