@@ -126,3 +126,31 @@ def test_segment_table_matches_a_recomputation(room):
     assert (a < b).all() and len(t["adjacency"]) > s
     with pytest.raises(ValueError, match="segments"):
         _core.segment_table_voxels(voxels, centers, normals, colors, seg, k=int(s) + 1)
+
+
+def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists():
+    seq = SyntheticSequence(seed=11, frames=61, width=160, height=120, sensor="kinect", kind="living")
+    vmap, inc = _core.VoxelMap(), _core.IncrementalQpos()
+    members: dict[int, set] = {}
+    for i in range(0, len(seq), 4):
+        f = seq[i]
+        rev = vmap.revision
+        vmap.integrate(f.depth, f.intrinsics, f.pose, f.color)
+        blocks = vmap.changed_blocks(rev, neighbours=True)
+        s = vmap.surface(min_weight=2.0, blocks=blocks)
+        ch = inc.update(blocks, s["voxels"], s["centers"], s["normals"])
+        vox, seg = inc.assignments()
+        now: dict[int, set] = {}
+        for v, sid in zip(map(tuple, vox), seg.tolist(), strict=True):
+            now.setdefault(sid, set()).add(v)
+        assert set(ch["created"].tolist()) == now.keys() - members.keys()
+        assert set(ch["removed"].tolist()) == members.keys() - now.keys()
+        moved = {sid for sid in now.keys() & members.keys() if now[sid] != members[sid]}
+        assert moved <= set(ch["changed"].tolist()), "every segment whose members changed is reported"
+        members = now
+    # The tracked elements are exactly the map's surface voxels.
+    final = vmap.surface(min_weight=2.0)
+    vox, seg = inc.assignments()
+    assert {tuple(v) for v in final["voxels"]} == {tuple(v) for v in vox}
+    sizes = np.bincount(seg)
+    assert 30 <= sizes[sizes > 0].mean() <= 90

@@ -7,6 +7,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "IncrementalQpos",
     "SyntheticScene",
     "VoxelMap",
     "__version__",
@@ -84,12 +85,41 @@ class VoxelMap:
         pose: NDArray[np.float64],
         tolerance: float = 0.05,
     ) -> dict[str, Any]: ...
-    def surface(self, min_weight: float = 1.0, since: int = 0) -> dict[str, NDArray[Any]]: ...
+    def surface(
+        self, min_weight: float = 1.0, since: int = 0, blocks: NDArray[np.int32] | None = None
+    ) -> dict[str, NDArray[Any]]: ...
+    def changed_blocks(self, since: int = 0, neighbours: bool = False) -> NDArray[np.int32]: ...
     def mesh(self, min_weight: float = 1.0) -> dict[str, NDArray[Any]]: ...
     def transfer_labels(self, points: NDArray[np.float32], radius: float = 0.05) -> dict[str, NDArray[Any]]: ...
     def save(self, path: str | PathLike[str]) -> None: ...
     @staticmethod
     def load(path: str | PathLike[str]) -> VoxelMap: ...
+
+@final
+class IncrementalQpos:
+    """QPOS kept up to date with a live map; segment ids are stable."""
+
+    def __new__(
+        cls,
+        expected_size: float = 60.0,
+        merge_rule: str = "global",
+        gate: float = 9.0,
+        nu: float = 10.0,
+        eps: float = 1e-4,
+        min_size: int | None = None,
+    ) -> IncrementalQpos: ...
+    @property
+    def segment_count(self) -> int: ...
+    @property
+    def element_count(self) -> int: ...
+    def update(
+        self,
+        blocks: NDArray[np.int32],
+        voxels: NDArray[np.int64],
+        centers: NDArray[np.float32],
+        normals: NDArray[np.float32],
+    ) -> dict[str, NDArray[np.uint32]]: ...
+    def assignments(self) -> tuple[NDArray[np.int64], NDArray[np.uint32]]: ...
 
 def write_mesh_ply(
     path: str | PathLike[str],

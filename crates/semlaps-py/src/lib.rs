@@ -237,6 +237,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<SyntheticScene>()?;
     m.add_class::<map::VoxelMap>()?;
+    m.add_class::<segment::IncrementalQpos>()?;
     m.add_function(wrap_pyfunction!(map::write_mesh_ply, m)?)?;
     m.add_function(wrap_pyfunction!(segment::qpos_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(segment::qpos_voxels, m)?)?;

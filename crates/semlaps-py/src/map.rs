@@ -99,6 +99,22 @@ impl VoxelMap {
         self.map.revision()
     }
 
+    /// Keys (B, 3) int32 of the blocks changed after revision `since`, sorted; with
+    /// `neighbours`, also the allocated blocks around them, whose surface voxels a change
+    /// can affect too (what incremental over-segmentation needs).
+    #[pyo3(signature = (since=0, neighbours=false))]
+    fn changed_blocks<'py>(
+        &self,
+        py: Python<'py>,
+        since: u64,
+        neighbours: bool,
+    ) -> PyResult<Bound<'py, PyArray2<i32>>> {
+        rows(
+            py,
+            if neighbours { self.map.changed_blocks_and_neighbours(since) } else { self.map.changed_blocks(since) },
+        )
+    }
+
     /// Fuses a depth frame (H, W) float32 metres (0 = invalid) and optional colour
     /// (H, W, 3) uint8 seen with `intrinsics` (3x3) from `pose` (4x4 camera-to-world).
     /// Returns {"revision", "blocks": changed block keys (B, 3) int32, "allocated"}.
@@ -175,14 +191,36 @@ impl VoxelMap {
     }
 
     /// Surface voxels (one layer at each zero crossing of the TSDF) with at least
-    /// `min_weight`, in blocks changed after revision `since` (0 = all). Returns a dict of
+    /// `min_weight`, in blocks changed after revision `since` (0 = all), or in the
+    /// given `blocks` (B, 3) int32. Returns a dict of
     /// `voxels` (N, 3) int64, `centers` (N, 3) float32, `normals` (N, 3) float32,
     /// `sdf` (N,) float32 metres, `colors` (N, 3) uint8, `weights` (N,) float32,
     /// `labels` (N,) uint16, `probs` (N, num_classes) float32, `observations` (N,) uint32.
-    #[pyo3(signature = (min_weight=1.0, since=0))]
-    fn surface<'py>(&self, py: Python<'py>, min_weight: f32, since: u64) -> PyResult<Bound<'py, PyDict>> {
+    #[pyo3(signature = (min_weight=1.0, since=0, blocks=None))]
+    fn surface<'py>(
+        &self,
+        py: Python<'py>,
+        min_weight: f32,
+        since: u64,
+        blocks: Option<PyReadonlyArray2<'py, i32>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let keys: Option<Vec<[i32; 3]>> = match &blocks {
+            None => None,
+            Some(b) => {
+                let b = b.as_array();
+                if b.shape()[1] != 3 {
+                    return Err(PyValueError::new_err(format!("blocks must have shape (B, 3), got {:?}", b.shape())));
+                }
+                Some(b.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+            }
+        };
         let map = &self.map;
-        let s = run(py, || Ok(map.surface(min_weight, since)))?;
+        let s = run(py, || {
+            Ok(match &keys {
+                Some(k) => map.surface_in(min_weight, k),
+                None => map.surface(min_weight, since),
+            })
+        })?;
         let n = s.voxels.len();
         let c = map.config().num_classes;
         let out = PyDict::new(py);

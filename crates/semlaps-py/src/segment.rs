@@ -1,12 +1,12 @@
 //! Over-segmentation functions (QPOS, Felzenszwalb) and their metrics.
 
 use numpy::ndarray::{Array1, Array2};
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use semlaps_core::segment::{felzenszwalb, metrics, qpos, table, Graph, MergeRule, QposConfig};
+use semlaps_core::segment::{felzenszwalb, incremental, metrics, qpos, table, Graph, MergeRule, QposConfig};
 
 use crate::run;
 
@@ -267,4 +267,75 @@ pub fn segment_table_mesh<'py>(
     let labels = segments.as_array().to_vec();
     let t = run(py, || table::build(&Graph::from_mesh(&v, &f)?, &labels, &colours, &p, classes, k))?;
     table_dict(py, t)
+}
+
+type Assignments<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<u32>>);
+
+/// QPOS kept up to date with a live map: feed it, after each map update, the changed
+/// blocks and all surface voxels they now hold (`VoxelMap.changed_blocks(since)` and
+/// `VoxelMap.surface(since=...)`). Segment ids are stable.
+#[pyclass(module = "semlaps._core")]
+pub struct IncrementalQpos {
+    inner: incremental::IncrementalQpos,
+}
+
+#[pymethods]
+impl IncrementalQpos {
+    #[new]
+    #[pyo3(signature = (expected_size=60.0, merge_rule="global", gate=9.0, nu=10.0, eps=1e-4, min_size=None))]
+    fn new(
+        expected_size: f64,
+        merge_rule: &str,
+        gate: f64,
+        nu: f64,
+        eps: f64,
+        min_size: Option<u32>,
+    ) -> PyResult<Self> {
+        let cfg = config(expected_size, merge_rule, true, nu, eps, min_size)?;
+        Ok(IncrementalQpos { inner: incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)? })
+    }
+
+    #[getter]
+    fn segment_count(&self) -> usize {
+        self.inner.segment_count()
+    }
+
+    #[getter]
+    fn element_count(&self) -> usize {
+        self.inner.element_count()
+    }
+
+    /// Applies one map update; returns {"created", "changed", "removed"} segment ids (uint32).
+    fn update<'py>(
+        &mut self,
+        py: Python<'py>,
+        blocks: PyReadonlyArray2<'py, i32>,
+        voxels: PyReadonlyArray2<'py, i64>,
+        centers: PyReadonlyArray2<'py, f32>,
+        normals: PyReadonlyArray2<'py, f32>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let b = blocks.as_array();
+        if b.shape()[1] != 3 {
+            return Err(PyValueError::new_err(format!("blocks must have shape (B, 3), got {:?}", b.shape())));
+        }
+        let keys: Vec<[i32; 3]> = b.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
+        let inner = &mut self.inner;
+        let ch = run(py, || inner.update(&keys, &vox, &c, &n))?;
+        let d = PyDict::new(py);
+        d.set_item("created", Array1::from_vec(ch.created).into_pyarray(py))?;
+        d.set_item("changed", Array1::from_vec(ch.changed).into_pyarray(py))?;
+        d.set_item("removed", Array1::from_vec(ch.removed).into_pyarray(py))?;
+        Ok(d)
+    }
+
+    /// (voxels (N, 3) int64 sorted, segments (N,) uint32): the current assignment.
+    fn assignments<'py>(&self, py: Python<'py>) -> PyResult<Assignments<'py>> {
+        let a = self.inner.assignments();
+        let n = a.len();
+        let vox: Vec<i64> = a.iter().flat_map(|(v, _)| *v).collect();
+        let seg: Vec<u32> = a.iter().map(|(_, s)| *s).collect();
+        let vox = Array2::from_shape_vec((n, 3), vox).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok((vox.into_pyarray(py), Array1::from_vec(seg).into_pyarray(py)))
+    }
 }

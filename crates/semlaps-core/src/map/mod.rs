@@ -212,6 +212,28 @@ impl VoxelMap {
         keys
     }
 
+    /// The blocks changed after `revision` and the allocated blocks around them (26-ring):
+    /// a change can turn voxels across a block border into (or out of) surface voxels,
+    /// since the surface test and the normals read the neighbouring voxels.
+    pub fn changed_blocks_and_neighbours(&self, revision: u64) -> Vec<BlockKey> {
+        let mut out: rustc_hash::FxHashSet<BlockKey> = rustc_hash::FxHashSet::default();
+        for k in self.changed_blocks(revision) {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let n = [k[0] + dx, k[1] + dy, k[2] + dz];
+                        if self.index.contains_key(&n) {
+                            out.insert(n);
+                        }
+                    }
+                }
+            }
+        }
+        let mut keys: Vec<BlockKey> = out.into_iter().collect();
+        keys.sort_unstable();
+        keys
+    }
+
     /// Block key and voxel index of global voxel `v`.
     #[inline]
     pub fn locate(v: [i64; 3]) -> (BlockKey, usize) {

@@ -40,6 +40,18 @@ impl VoxelMap {
     pub fn surface(&self, min_weight: f32, since: u64) -> Surface {
         let mut order: Vec<usize> = (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > since).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
+        self.surface_of(min_weight, &order)
+    }
+
+    /// Surface voxels in the given blocks (unallocated keys are skipped).
+    pub fn surface_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Surface {
+        let mut order: Vec<usize> = blocks.iter().filter_map(|k| self.index.get(k).map(|&i| i as usize)).collect();
+        order.sort_unstable_by_key(|&i| self.keys[i]);
+        order.dedup();
+        self.surface_of(min_weight, &order)
+    }
+
+    fn surface_of(&self, min_weight: f32, order: &[usize]) -> Surface {
         let trunc = self.config.truncation();
         let classes = self.config.num_classes;
         let parts: Vec<Surface> = order

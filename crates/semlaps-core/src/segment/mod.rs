@@ -10,6 +10,7 @@
 
 pub mod felzenszwalb;
 pub mod graph;
+pub mod incremental;
 pub mod metrics;
 pub mod qpos;
 pub mod stats;

@@ -91,7 +91,7 @@ pub fn segment(graph: &Graph, cfg: &QposConfig) -> Result<Vec<u32>> {
     Ok(merge_small(graph, &order, &labels, cfg.min_size()))
 }
 
-fn merge_by_size(graph: &Graph, order: &[usize], cfg: &QposConfig) -> Vec<u32> {
+pub(super) fn merge_by_size(graph: &Graph, order: &[usize], cfg: &QposConfig) -> Vec<u32> {
     let s = cfg.expected_size;
     let mut uf = UnionFind::new(graph.len());
     let mut total: f64 = graph.len() as f64 * (1.0 - s).abs();
