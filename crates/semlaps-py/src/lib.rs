@@ -32,6 +32,15 @@ pub(crate) fn run<T: Send>(py: Python<'_>, f: impl FnOnce() -> Result<T, Error> 
         .map_err(to_py_err)
 }
 
+/// Block keys from a (B, 3) int32 array.
+pub(crate) fn block_keys(a: &numpy::PyReadonlyArray2<'_, i32>) -> PyResult<Vec<[i32; 3]>> {
+    let b = a.as_array();
+    if b.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!("blocks must have shape (B, 3), got {:?}", b.shape())));
+    }
+    Ok(b.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+}
+
 pub(crate) fn matrix4(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<nalgebra::Matrix4<f64>> {
     let v = a.as_array();
     if v.shape() != [4, 4] {

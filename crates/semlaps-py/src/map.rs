@@ -204,16 +204,7 @@ impl VoxelMap {
         since: u64,
         blocks: Option<PyReadonlyArray2<'py, i32>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let keys: Option<Vec<[i32; 3]>> = match &blocks {
-            None => None,
-            Some(b) => {
-                let b = b.as_array();
-                if b.shape()[1] != 3 {
-                    return Err(PyValueError::new_err(format!("blocks must have shape (B, 3), got {:?}", b.shape())));
-                }
-                Some(b.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
-            }
-        };
+        let keys = blocks.as_ref().map(crate::block_keys).transpose()?;
         let map = &self.map;
         let s = run(py, || {
             Ok(match &keys {

@@ -314,11 +314,7 @@ impl IncrementalQpos {
         centers: PyReadonlyArray2<'py, f32>,
         normals: PyReadonlyArray2<'py, f32>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let b = blocks.as_array();
-        if b.shape()[1] != 3 {
-            return Err(PyValueError::new_err(format!("blocks must have shape (B, 3), got {:?}", b.shape())));
-        }
-        let keys: Vec<[i32; 3]> = b.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let keys = crate::block_keys(&blocks)?;
         let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
         let inner = &mut self.inner;
         let ch = run(py, || inner.update(&keys, &vox, &c, &n))?;
