@@ -129,7 +129,9 @@ def test_segment_table_matches_a_recomputation(room):
 
 
 def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists():
-    seq = SyntheticSequence(seed=11, frames=61, width=160, height=120, sensor="kinect", kind="living")
+    # The room of the `room` fixture, mapped frame by frame. (At 160x120 the incremental
+    # OSE came out 16 % above batch: 0.029 against 0.025.)
+    seq = SyntheticSequence(seed=11, frames=121, width=320, height=240, sensor="kinect", kind="living")
     vmap, inc = _core.VoxelMap(), _core.IncrementalQpos()
     members: dict[int, set] = {}
     for i in range(0, len(seq), 4):
@@ -151,6 +153,15 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     # The tracked elements are exactly the map's surface voxels.
     final = vmap.surface(min_weight=2.0)
     vox, seg = inc.assignments()
-    assert {tuple(v) for v in final["voxels"]} == {tuple(v) for v in vox}
-    sizes = np.bincount(seg)
-    assert 30 <= sizes[sizes > 0].mean() <= 90
+    order = np.lexsort(final["voxels"].T[::-1])
+    assert np.array_equal(vox, final["voxels"][order])
+    # And the incremental result is as good as batch QPOS on the final map (within 10 %).
+    gt = seq.scene.gt_mesh()
+    _, idx = cKDTree(gt["vertices"]).query(final["centers"][order])
+    truth = gt["instances"][idx].astype(np.uint32)
+    classes = nyu40_to_scannet20(gt["labels"][idx]).astype(np.uint32)
+    mi = _core.segmentation_metrics(seg, truth, classes)
+    batch = _core.qpos_voxels(vox, final["centers"][order], final["normals"][order])
+    mb = _core.segmentation_metrics(batch, truth, classes)
+    assert mi["use"] <= 1.1 * mb["use"] and mi["ose"] <= 1.1 * mb["ose"], (mi, mb)
+    assert 0.75 * mb["mean_size"] <= mi["mean_size"] <= 1.25 * mb["mean_size"]

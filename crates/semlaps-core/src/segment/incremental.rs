@@ -9,10 +9,12 @@
 //! - The rest are grouped among themselves by the size-driven merges of batch QPOS and
 //!   become new segments; groups below `min_size` join the cheapest bordering segment
 //!   when there is one.
+//! - Touched segments still below `min_size` merge into the bordering segment they fit
+//!   best, when the cost is within the gate and the union is not too large.
 //!
 //! Segment ids are stable (a segment keeps its id while it has elements) and every update
 //! reports exactly which segments were created, changed and removed. The boundary
-//! clean-up of batch QPOS is not run here yet.
+//! clean-up of batch QPOS runs on the segments an update touched.
 
 use std::collections::BTreeSet;
 
@@ -53,6 +55,7 @@ pub struct IncrementalQpos {
     elements: FxHashMap<Voxel, Element>,
     by_block: FxHashMap<BlockKey, FxHashSet<Voxel>>,
     segments: FxHashMap<u32, SegmentStats>,
+    members: FxHashMap<u32, FxHashSet<Voxel>>,
     next_id: u32,
 }
 
@@ -81,6 +84,7 @@ impl IncrementalQpos {
             elements: FxHashMap::default(),
             by_block: FxHashMap::default(),
             segments: FxHashMap::default(),
+            members: FxHashMap::default(),
             next_id: 0,
         })
     }
@@ -185,6 +189,7 @@ impl IncrementalQpos {
                     None => {
                         self.elements.remove(&v);
                         self.by_block.get_mut(b).expect("block listed").remove(&v);
+                        self.members.get_mut(&e.segment).expect("segment has members").remove(&v);
                     }
                 }
             }
@@ -275,7 +280,115 @@ impl IncrementalQpos {
             }
         }
 
-        // 4. What changed.
+        // 4. Segments left below the minimum size join the bordering segment they fit best
+        //    (by the cost of their centroid and normal), when it is within the gate and the
+        //    union stays below 1.5 times the expected size.
+        let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
+        let mut small: Vec<u32> = created
+            .iter()
+            .chain(before.keys())
+            .copied()
+            .filter(|id| self.segments.get(id).is_some_and(|s| s.count > 0 && s.count < min_size))
+            .collect();
+        small.sort_unstable();
+        small.dedup();
+        for id in small {
+            let Some(st) = self.segments.get(&id).copied() else { continue };
+            if st.count == 0 || st.count >= min_size {
+                continue;
+            }
+            let mut bordering: BTreeSet<u32> = BTreeSet::new();
+            for v in &self.members[&id] {
+                for n in neighbours(v) {
+                    if let Some(e) = self.elements.get(&n) {
+                        if e.segment != id {
+                            bordering.insert(e.segment);
+                        }
+                    }
+                }
+            }
+            let centroid: [f64; 3] = st.mean().into();
+            let normal: [f64; 3] = st.normal().into();
+            let mut best: Option<(f64, u32)> = None;
+            for other in bordering {
+                let os = &self.segments[&other];
+                if (os.count + st.count) as f64 > 1.5 * self.cfg.expected_size {
+                    continue;
+                }
+                let c = self.cost(os, &centroid, &normal);
+                if c <= self.gate && best.is_none_or(|(bc, _)| c < bc) {
+                    best = Some((c, other));
+                }
+            }
+            let Some((_, target)) = best else { continue };
+            touch(&mut before, &self.segments, target);
+            touch(&mut before, &self.segments, id);
+            let moved: Vec<Voxel> = self.members.remove(&id).expect("members").into_iter().collect();
+            for v in &moved {
+                self.elements.get_mut(v).expect("member is an element").segment = target;
+            }
+            self.members.get_mut(&target).expect("target members").extend(moved);
+            self.segments.get_mut(&target).expect("target").merge(&st);
+            *self.segments.get_mut(&id).expect("small") = SegmentStats::default();
+        }
+        // 5. Boundary clean-up on the touched segments, as in batch QPOS: elements of
+        //    segments of at least the expected size move to the bordering segment (or stay)
+        //    by the lowest cost, judged against the statistics before the moves.
+        if self.cfg.cleanup {
+            let mut ids: Vec<u32> = created.iter().chain(before.keys()).copied().collect();
+            ids.sort_unstable();
+            ids.dedup();
+            let snapshot: FxHashMap<u32, SegmentStats> = self.segments.clone();
+            let mut moves: Vec<(Voxel, u32, u32)> = Vec::new();
+            for id in ids {
+                let Some(st) = snapshot.get(&id) else { continue };
+                if (st.count as f64) < self.cfg.expected_size {
+                    continue;
+                }
+                let mut mine: Vec<Voxel> = self.members[&id].iter().copied().collect();
+                mine.sort_unstable();
+                for v in mine {
+                    let e = self.elements[&v];
+                    let mut best = (self.cost(st, &e.pos, &e.normal), id);
+                    let bordering: BTreeSet<u32> = neighbours(&v)
+                        .filter_map(|n| self.elements.get(&n).map(|o| o.segment))
+                        .filter(|&o| o != id)
+                        .collect();
+                    for other in bordering {
+                        let c = self.cost(&snapshot[&other], &e.pos, &e.normal);
+                        if c < best.0 {
+                            best = (c, other);
+                        }
+                    }
+                    if best.1 != id {
+                        moves.push((v, id, best.1));
+                    }
+                }
+            }
+            for (v, from, to) in moves {
+                let e = self.elements[&v];
+                touch(&mut before, &self.segments, from);
+                touch(&mut before, &self.segments, to);
+                self.segments.get_mut(&from).expect("from").remove(&e.pos, &e.normal);
+                self.segments.get_mut(&to).expect("to").add(&e.pos, &e.normal);
+                self.members.get_mut(&from).expect("from members").remove(&v);
+                self.members.get_mut(&to).expect("to members").insert(v);
+                self.elements.get_mut(&v).expect("element").segment = to;
+            }
+        }
+
+        // Segments created and emptied within this update never existed for the caller.
+        created.retain(|id| {
+            let alive = self.segments.get(id).is_some_and(|s| s.count > 0);
+            if !alive {
+                self.segments.remove(id);
+                self.members.remove(id);
+                before.remove(id);
+            }
+            alive
+        });
+
+        // 6. What changed.
         let mut changes = SegmentChanges { created, ..Default::default() };
         let mut ids: Vec<u32> = before.keys().copied().collect();
         ids.sort_unstable();
@@ -283,6 +396,7 @@ impl IncrementalQpos {
             let now = self.segments[&id];
             if now.count == 0 {
                 self.segments.remove(&id);
+                self.members.remove(&id);
                 changes.removed.push(id);
             } else if now != before[&id] && !changes.created.contains(&id) {
                 changes.changed.push(id);
@@ -294,6 +408,7 @@ impl IncrementalQpos {
     fn insert(&mut self, v: Voxel, pos: [f64; 3], normal: [f64; 3], segment: u32) {
         self.elements.insert(v, Element { pos, normal, segment });
         self.by_block.entry(block_of(&v)).or_default().insert(v);
+        self.members.entry(segment).or_default().insert(v);
     }
 }
 
