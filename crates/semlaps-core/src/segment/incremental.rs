@@ -72,17 +72,6 @@ fn neighbours(v: &Voxel) -> impl Iterator<Item = Voxel> + '_ {
     })
 }
 
-fn face_neighbours(v: &Voxel) -> [Voxel; 6] {
-    [
-        [v[0] - 1, v[1], v[2]],
-        [v[0] + 1, v[1], v[2]],
-        [v[0], v[1] - 1, v[2]],
-        [v[0], v[1] + 1, v[2]],
-        [v[0], v[1], v[2] - 1],
-        [v[0], v[1], v[2] + 1],
-    ]
-}
-
 impl IncrementalQpos {
     pub fn new(cfg: QposConfig, gate: f64) -> Result<Self> {
         cfg.validate()?;
