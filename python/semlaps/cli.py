@@ -9,13 +9,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .cli_lpn import CliError
+from .cli_lpn import add_parsers as add_lpn_parsers
 from .mapping import evaluate_on_mesh, integrate_sequence
 from .meshes import write_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
-
-
-class CliError(Exception):
-    """An error to report as one line, without a traceback."""
 
 
 def _writable_dir(path: Path) -> Path:
@@ -169,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
     p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
     p.set_defaults(func=cmd_oseg)
+    add_lpn_parsers(sub)
     return parser
 
 

@@ -153,6 +153,27 @@ class SyntheticSequence:
         return out
 
 
+def expand_spec(spec: str) -> list[str]:
+    """`synthetic:seed=3..5,frames=100` -> one spec per seed 3, 4, 5 (inclusive range);
+    any other spec is returned as is."""
+    if not spec.startswith("synthetic"):
+        return [spec]
+    head, _, rest = spec.partition(":")
+    items = rest.split(",") if rest else []
+    for j, item in enumerate(items):
+        key, _, value = item.partition("=")
+        if key == "seed" and ".." in value:
+            lo, _, hi = value.partition("..")
+            try:
+                seeds = range(int(lo), int(hi) + 1)
+            except ValueError as e:
+                raise ValueError(f"synthetic spec: bad seed range {value!r} (expected e.g. 0..9)") from e
+            if not seeds:
+                raise ValueError(f"synthetic spec: empty seed range {value!r}")
+            return [f"{head}:" + ",".join([*items[:j], f"seed={s}", *items[j + 1 :]]) for s in seeds]
+    return [spec]
+
+
 def parse_spec(spec: str) -> SyntheticSequence:
     """Builds a sequence from a spec such as `synthetic:seed=3,frames=100,sensor=kinect`."""
     if not spec.startswith("synthetic"):

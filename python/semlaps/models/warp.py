@@ -137,11 +137,14 @@ def forward_splat(
     # Invalid points go to a spare slot n, dropped at the end.
     target = torch.where(ok, vi * w + ui, torch.full_like(ui, n)).long()
     inf = torch.full((b, n + 1), float("inf"), dtype=z.dtype, device=z.device)
-    zbuf = inf.scatter_reduce(1, target, torch.where(ok, z, torch.full_like(z, float("inf"))), "amin")
+    # (The reshapes restore the rank that ONNX shape inference loses through the If
+    # node the exporter wraps scatter_reduce in.)
+    zbuf = inf.scatter_reduce(1, target, torch.where(ok, z, torch.full_like(z, float("inf"))), "amin").reshape(b, n + 1)
     wins = ok & (z <= zbuf.gather(1, target))
     index = torch.arange(n, device=z.device).view(1, n).expand(b, n)
     none = torch.full((b, n + 1), -1, dtype=torch.long, device=z.device)
-    winner = none.scatter_reduce(1, target, torch.where(wins, index, torch.full_like(index, -1)), "amax")[:, :n]
+    winner = none.scatter_reduce(1, target, torch.where(wins, index, torch.full_like(index, -1)), "amax")
+    winner = winner.reshape(b, n + 1)[:, :n]
     hit = winner >= 0
     gathered = src_feat.reshape(b, c, n).gather(2, winner.clamp(min=0).view(b, 1, n).expand(b, c, n))
     valid = hit & _agrees(zbuf[:, :n], ref_depth.reshape(b, n)) & (ref_depth.reshape(b, n) > 0)

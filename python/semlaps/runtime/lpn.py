@@ -1,0 +1,209 @@
+"""Sequential LPN inference with onnxruntime (numpy only, no torch).
+
+Each frame goes through the exported per-frame step once. Its cache entry (latent
+priors at strides 4/8/16, or stride-4 logits for late fusion), depth and pose enter a
+ring buffer of the last M key-frames; later frames re-project what the buffer holds.
+A frame becomes a key-frame every `key_every` frames; the buffer is emptied when the
+sequence jumps (a frame gap longer than `max_gap`, or a pose change between
+consecutive frames beyond `max_jump_m` / `max_jump_deg`), since old views would then
+not describe the scene in front of the camera.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+
+from ..datasets.base import Frame
+from ..geometry import check_intrinsics, check_pose, scale_intrinsics
+
+ONNX_FORMAT = "semlaps-lpn-onnx"
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "lpn-small-rgbd-240x320.onnx"
+
+
+class ModelError(ValueError):
+    """A model file is missing, unreadable or not a semlaps LPN export."""
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """probs: (h, w, 21) float32 class probabilities at the model's resolution;
+    labels: (H, W) uint8 arg-max at the input frame's resolution; views: how many views
+    (this one + priors) went into it; ms: the network's time for this frame."""
+
+    probs: np.ndarray
+    labels: np.ndarray
+    views: int
+    ms: float
+
+
+@dataclass
+class _KeyFrame:
+    index: int
+    depth: np.ndarray  # (1, H, W) at model resolution
+    pose: np.ndarray  # (4, 4) float32
+    cache: list[np.ndarray]  # one (C, h, w) map per cached level
+
+
+def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
+    r = a[:3, :3].T @ b[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def available_providers(device: str = "cpu") -> list[str]:
+    """CPU, or CUDA first when asked for and present."""
+    have = ort.get_available_providers()
+    if device == "cuda":
+        if "CUDAExecutionProvider" not in have:
+            raise ModelError("onnxruntime has no CUDA provider here (install onnxruntime-gpu)")
+        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    return ["CPUExecutionProvider"]
+
+
+def read_metadata(session: ort.InferenceSession, path: Path) -> dict[str, Any]:
+    raw = session.get_modelmeta().custom_metadata_map.get("semlaps")
+    if raw is None:
+        raise ModelError(f"{path}: an ONNX file, but not a semlaps LPN export (no 'semlaps' metadata)")
+    meta = json.loads(raw)
+    if meta.get("format") != ONNX_FORMAT:
+        raise ModelError(f"{path}: unknown model format {meta.get('format')!r}")
+    return meta
+
+
+class LPNRuntime:
+    """Runs an exported LPN over a sequence, one frame at a time.
+
+    views: views per prediction (the frame itself + up to views-1 prior key-frames);
+    default: all the model's slots + 1. A single-view model always uses 1.
+    """
+
+    def __init__(
+        self,
+        model: str | Path | None = None,
+        views: int | None = None,
+        key_every: int = 20,
+        max_gap: int = 80,
+        max_jump_m: float = 0.5,
+        max_jump_deg: float = 30.0,
+        device: str = "cpu",
+        threads: int | None = None,
+    ):
+        self.path = Path(model) if model is not None else DEFAULT_MODEL
+        if not self.path.is_file():
+            raise ModelError(f"{self.path}: model file not found")
+        options = ort.SessionOptions()
+        options.log_severity_level = 3  # the splat warp's If nodes make ORT warn about shapes
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=available_providers(device))
+        except ort.capi.onnxruntime_pybind11_state.Fail as e:  # type: ignore[attr-defined]
+            raise ModelError(f"{self.path}: cannot load the model ({e})") from e
+        except Exception as e:  # onnxruntime raises its own exception types for bad files
+            raise ModelError(f"{self.path}: cannot load the model ({e})") from e
+        self.meta = read_metadata(self.session, self.path)
+        self.size = (int(self.meta["height"]), int(self.meta["width"]))
+        self.slots = int(self.meta["slots"])
+        self.levels = self.meta["cache"]
+        max_views = self.slots + 1
+        if views is None:
+            views = max_views
+        if not 1 <= views <= max_views:
+            raise ValueError(f"{self.meta['name']} takes 1 to {max_views} views, got views={views}")
+        if key_every < 1 or max_gap < 1:
+            raise ValueError(f"key_every and max_gap must be positive, got {key_every}, {max_gap}")
+        self.views, self.key_every, self.max_gap = views, key_every, max_gap
+        self.max_jump_m, self.max_jump_deg = max_jump_m, max_jump_deg
+        self.inputs = {i.name for i in self.session.get_inputs()}
+        self.buffer: deque[_KeyFrame] = deque(maxlen=max(self.slots, 1))
+        self._last: tuple[int, np.ndarray] | None = None
+        self._count = 0
+        self.resets = 0
+
+    @property
+    def name(self) -> str:
+        return str(self.meta["name"])
+
+    def reset(self) -> None:
+        self.buffer.clear()
+        self._last = None
+
+    def _prepare(self, color: np.ndarray, depth: np.ndarray, k: np.ndarray):
+        h, w = depth.shape
+        if color.shape != (h, w, 3):
+            raise ValueError(f"colour {color.shape} and depth {depth.shape} must have the same size (H, W, 3) / (H, W)")
+        mh, mw = self.size
+        if (h, w) != (mh, mw):
+            color = np.asarray(Image.fromarray(color).resize((mw, mh), Image.BILINEAR))
+            depth = np.asarray(Image.fromarray(depth.astype(np.float32)).resize((mw, mh), Image.NEAREST))
+            k = scale_intrinsics(k, mw / w, mh / h)
+        rgb = (np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32) / 255.0)[None]
+        d = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)[None, None]
+        return rgb, d, k.astype(np.float32)[None]
+
+    def _jumped(self, index: int, pose: np.ndarray) -> bool:
+        if self._last is None:
+            return False
+        last_index, last_pose = self._last
+        if index - last_index > self.max_gap or index < last_index:
+            return True
+        moved = float(np.linalg.norm(pose[:3, 3] - last_pose[:3, 3]))
+        return moved > self.max_jump_m or _rotation_deg(last_pose, pose) > self.max_jump_deg
+
+    def _feed(self, rgb, depth, k, pose) -> dict[str, np.ndarray]:
+        mh, mw = self.size
+        m = max(self.slots, 1)
+        priors = list(self.buffer)[::-1][: self.views - 1]  # newest first
+        prior_depth = np.zeros((1, m, 1, mh, mw), np.float32)
+        prior_pose = np.tile(np.eye(4, dtype=np.float32), (1, m, 1, 1))
+        valid = np.zeros((1, m), np.float32)
+        maps = [np.zeros((1, m, lv["channels"], lv["height"], lv["width"]), np.float32) for lv in self.levels]
+        for j, kf in enumerate(priors):
+            prior_depth[0, j], prior_pose[0, j], valid[0, j] = kf.depth, kf.pose, 1.0
+            for level, cached in zip(maps, kf.cache, strict=True):
+                level[0, j] = cached
+        feed = {"rgb": rgb, "depth": depth, "k": k, "pose": pose[None].astype(np.float32)}
+        feed.update(prior_depth=prior_depth, prior_pose=prior_pose, prior_valid=valid)
+        feed.update({f"prior_{lv['name']}": x for lv, x in zip(self.levels, maps, strict=True)})
+        return {name: x for name, x in feed.items() if name in self.inputs}
+
+    def step(
+        self, color: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray, index: int | None = None
+    ) -> Prediction:
+        """Predicts one frame: colour (H, W, 3) uint8, depth (H, W) metres, the 3x3
+        intrinsics of the depth image, the 4x4 camera-to-world pose, and the frame
+        number (default: one more than the last)."""
+        index = self._count if index is None else int(index)
+        self._count = index + 1
+        k = check_intrinsics(intrinsics, f"frame {index}")
+        pose = check_pose(pose, f"frame {index}")
+        if self._jumped(index, pose):
+            self.reset()
+            self.resets += 1
+        rgb, d, k_model = self._prepare(np.asarray(color), np.asarray(depth), k)
+        feed = self._feed(rgb, d, k_model, pose)
+        start = time.perf_counter()
+        outputs = self.session.run(None, feed)
+        ms = 1000.0 * (time.perf_counter() - start)
+        probs = outputs[0][0].transpose(1, 2, 0)
+        used = 1 + min(len(self.buffer), self.views - 1)
+        newest = self.buffer[-1].index if self.buffer else None
+        if self.slots and (newest is None or index - newest >= self.key_every):
+            self.buffer.append(_KeyFrame(index, d[0], pose.astype(np.float32), [o[0] for o in outputs[1:]]))
+        self._last = (index, pose)
+        labels = probs.argmax(axis=2).astype(np.uint8)
+        h, w = np.asarray(depth).shape
+        if labels.shape != (h, w):
+            labels = np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
+        return Prediction(np.ascontiguousarray(probs), labels, used, ms)
+
+    def __call__(self, frame: Frame) -> Prediction:
+        return self.step(frame.color, frame.depth, frame.intrinsics, frame.pose, frame.index)

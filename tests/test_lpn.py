@@ -1,0 +1,252 @@
+"""LPN: the network's variants, training (loss goes down, checkpoints resume, DDP),
+ONNX export parity with torch, and the sequential onnxruntime runtime."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="the LPN needs the train extra (torch)")
+
+from semlaps.models import LPN, LPNConfig  # noqa: E402
+from semlaps.models.export import FrameStep, export_onnx, input_names  # noqa: E402
+from semlaps.runtime import LPNRuntime, ModelError  # noqa: E402
+from semlaps.synthetic import SyntheticSequence  # noqa: E402
+from semlaps.train.lpn import CheckpointError, TrainOptions, load_checkpoint, load_model, train  # noqa: E402
+from semlaps.train.samples import MultiViewSamples, view_groups  # noqa: E402
+
+SIZE = (96, 128)
+SPEC = "synthetic:seed={seed},frames=9,width=128,height=96,sensor=kinect"
+
+
+def _tiny(seed: int) -> SyntheticSequence:
+    return SyntheticSequence(seed=seed, frames=9, width=128, height=96, sensor="kinect")
+
+
+def _options(out: Path, **kw) -> TrainOptions:
+    base = dict(
+        out=out,
+        model=LPNConfig(backbone="small"),
+        step=2,
+        window=4,
+        size=SIZE,
+        epochs=3,
+        batch_size=2,
+        lr=2e-3,
+        augment=False,
+    )
+    base.update(kw)
+    return TrainOptions(**base)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A tiny multi-view LPN trained for three epochs on two short synthetic walks."""
+    out = tmp_path_factory.mktemp("lpn")
+    train(_options(out), [_tiny(1), _tiny(2)], [_tiny(3)])
+    return out
+
+
+def test_view_groups_take_the_nearest_grid_frames():
+    assert view_groups(100, 3, 20, 80)[:2] == [[0, 20, 40], [20, 0, 40]]
+    assert view_groups(100, 3, 20, 20) == [[20, 0, 40], [40, 20, 60], [60, 40, 80]]
+    assert view_groups(10, 3, 20, 80) == []
+
+
+def test_samples_keep_geometry_consistent_under_augmentation():
+    """After scale, crop and flip, a pixel of one view still back-projects to the
+    point the other view sees at its re-projection."""
+    from semlaps.models.warp import backward_warp, level_depth, level_intrinsics
+    from semlaps.train.samples import Augment
+
+    seq = SyntheticSequence(seed=2, frames=41, width=160, height=128, sensor="exact")
+    s = MultiViewSamples([seq], 2, 20, 20, (128, 160), (96, 128), Augment(flip=1.0), seed=3)
+    x = s[0]
+    k, d, p = x["k"], x["depth"], x["pose"]
+    # Paint the source view's world coordinates and warp them into the reference view.
+    v, u = torch.meshgrid(torch.arange(48.0), torch.arange(64.0), indexing="ij")
+    kl = level_intrinsics(k[1:2], 2)[0]
+    dl = level_depth(d[1:2], 2)[0, 0]
+    cam = torch.stack([(u - kl[0, 2]) / kl[0, 0] * dl, (v - kl[1, 2]) / kl[1, 1] * dl, dl])
+    world = torch.einsum("ij,jhw->ihw", p[1, :3, :3], cam) + p[1, :3, 3, None, None]
+    warped, mask = backward_warp(
+        world[None], level_depth(d[1:2], 2), level_depth(d[0:1], 2), level_intrinsics(k[0:1], 2), p[0:1], p[1:2]
+    )
+    kr, dr = level_intrinsics(k[0:1], 2)[0], level_depth(d[0:1], 2)[0, 0]
+    cam_r = torch.stack([(u - kr[0, 2]) / kr[0, 0] * dr, (v - kr[1, 2]) / kr[1, 1] * dr, dr])
+    world_r = torch.einsum("ij,jhw->ihw", p[0, :3, :3], cam_r) + p[0, :3, 3, None, None]
+    m = mask[0, 0] > 0
+    assert m.float().mean() > 0.3
+    err = (warped[0] - world_r).norm(dim=0)[m]
+    assert float(err.median()) < 0.03
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        LPNConfig(backbone="small"),
+        LPNConfig(backbone="small", depth_encoder=False),
+        LPNConfig(backbone="small", fusion="none"),
+        LPNConfig(backbone="small", fusion="logits", warp="splat"),
+    ],
+    ids=lambda c: c.name + "-" + c.warp,
+)
+def test_variants_predict_every_pixel(config):
+    model = LPN(config)
+    b, n, (h, w) = 2, 3, SIZE
+    k = torch.tensor([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]]).expand(b, n, 3, 3)
+    pose = torch.eye(4).expand(b, n, 4, 4)
+    ref, own = model(torch.rand(b, n, 3, h, w), torch.rand(b, n, 1, h, w) + 1, k, pose, torch.tensor([0, 2]))
+    assert ref.shape == (b, 21, h, w) and own.shape == (b, n, 21, h, w)
+    assert torch.isfinite(ref).all()
+
+
+def test_image_size_must_be_a_multiple_of_16():
+    with pytest.raises(ValueError, match="multiple of 16"):
+        LPN(LPNConfig(backbone="small")).encode(torch.rand(1, 3, 100, 128), torch.rand(1, 1, 100, 128))
+
+
+def test_training_lowers_the_loss_and_resumes(trained):
+    ckpt = load_checkpoint(trained / "last.pt")
+    losses = [h["loss"] for h in ckpt["history"]]
+    assert len(losses) == 3 and losses[-1] < 0.9 * losses[0], losses
+    assert ckpt["epoch"] == 3 and ckpt["step"] > 0
+    assert (trained / "best.pt").is_file() and (trained / "history.json").is_file()
+    # Resuming continues the same run: the step count goes on and history grows.
+    out = trained.parent / "resumed"
+    out.mkdir()
+    (out / "last.pt").write_bytes((trained / "last.pt").read_bytes())
+    result = train(_options(out, epochs=4, resume=True), [_tiny(1), _tiny(2)])
+    resumed = load_checkpoint(out / "last.pt")
+    assert [h["epoch"] for h in result["history"]] == [1, 2, 3, 4]
+    assert resumed["step"] == ckpt["step"] * 4 // 3
+
+
+def test_a_checkpoint_of_another_variant_is_refused(trained):
+    with pytest.raises(CheckpointError, match="lpn-base-small-rgbd"):
+        load_model(trained / "last.pt", LPNConfig(backbone="small", fusion="none"))
+    with pytest.raises(CheckpointError):
+        train(_options(trained, model=LPNConfig(backbone="large"), resume=True), [_tiny(1)])
+    bad = trained.parent / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(bad)
+
+
+def test_ddp_with_two_gloo_processes(tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    cmd += ["-m", "semlaps.cli", "train-lpn", "--train", SPEC.format(seed=1), SPEC.format(seed=2)]
+    cmd += ["--out", str(out), "--backbone", "small", "--size", "96x128", "--step", "2", "--window", "4"]
+    cmd += ["--epochs", "1", "--batch-size", "1", "--max-steps", "2"]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 2
+    assert ckpt["history"][0]["loss"] > 0
+
+
+def _frames(n: int = 4):
+    seq = SyntheticSequence(seed=2, frames=61, width=128, height=96, sensor="exact")
+    return [seq[i] for i in range(0, 20 * n, 20)][:n]
+
+
+@pytest.mark.parametrize("warp", ["backward", "splat"])
+def test_onnx_matches_torch(trained, tmp_path, warp):
+    model = load_model(trained / "last.pt")
+    if warp != model.config.warp:
+        swapped = LPN(LPNConfig.from_dict({**model.config.to_dict(), "warp": warp})).eval()
+        swapped.load_state_dict(model.state_dict())
+        model = swapped
+    path = export_onnx(model, tmp_path / f"lpn-{warp}.onnx", SIZE, slots=2)
+    rt = LPNRuntime(path, views=3, key_every=1)
+    frames = _frames(3)
+    step = FrameStep(model)
+    for i, f in enumerate(frames):
+        feed = rt._feed(*rt._prepare(f.color, f.depth, f.intrinsics), f.pose)
+        assert feed["prior_valid"].sum() == min(i, 2)
+        pred = rt(f)
+        names = input_names(model)
+        with torch.no_grad():
+            expected = step(*(torch.from_numpy(feed[n]) for n in names))[0][0].permute(1, 2, 0).numpy()
+        assert np.abs(pred.probs - expected).max() < 1e-4
+        assert pred.views == 1 + min(i, 2)
+        np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-5)
+
+
+def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
+    model = load_model(trained / "last.pt")
+    path = export_onnx(model, tmp_path / "lpn.onnx", SIZE, slots=2)
+    frames = _frames(4)
+    # With no prior view the multi-view model is its own single-view network (LPN-S).
+    single = LPNRuntime(path, views=1)
+    f = frames[0]
+    rgb = torch.from_numpy(f.color).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        alone = torch.softmax(model.upsample(model.decode(model.encode(rgb, torch.from_numpy(f.depth)[None, None]))), 1)
+    assert np.abs(single(f).probs - alone[0].permute(1, 2, 0).numpy()).max() < 1e-4
+    for views in (1, 2, 3):
+        rt = LPNRuntime(path, views=views, key_every=1)
+        used = [rt(f).views for f in frames]
+        assert used == [min(i + 1, views) for i in range(4)]
+    with pytest.raises(ValueError, match="1 to 3 views"):
+        LPNRuntime(path, views=4)
+
+
+def test_runtime_resets_when_the_pose_jumps(trained, tmp_path):
+    path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
+    rt = LPNRuntime(path, key_every=1)
+    frames = _frames(3)
+    rt(frames[0])
+    rt(frames[1])
+    jumped = frames[2].pose.copy()
+    jumped[:3, 3] += 2.0
+    pred = rt.step(frames[2].color, frames[2].depth, frames[2].intrinsics, jumped, frames[2].index)
+    assert pred.views == 1 and rt.resets == 1
+
+
+def test_runtime_rejects_bad_inputs(trained, tmp_path):
+    path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
+    rt = LPNRuntime(path)
+    f = _frames(1)[0]
+    with pytest.raises(ValueError, match="same size"):
+        rt.step(f.color[:50], f.depth, f.intrinsics, f.pose)
+    missing = np.full((4, 4), np.inf)
+    with pytest.raises(ValueError, match="non-finite"):
+        rt.step(f.color, f.depth, f.intrinsics, missing)
+    # Frames of another size are resized to the model's, labels come back at the frame's.
+    big = SyntheticSequence(seed=2, frames=1, width=256, height=192, sensor="exact")[0]
+    pred = rt(big)
+    assert pred.probs.shape == (96, 128, 21) and pred.labels.shape == (192, 256)
+    other = tmp_path / "other.onnx"
+    import onnx
+
+    h = onnx.helper
+    x = h.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])
+    y = h.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])
+    graph = h.make_graph([h.make_node("Identity", ["x"], ["y"])], "identity", [x], [y])
+    onnx.save(h.make_model(graph, opset_imports=[h.make_opsetid("", 18)]), str(other))
+    with pytest.raises(ModelError, match="not a semlaps LPN"):
+        LPNRuntime(other)
+    with pytest.raises(ModelError, match="not found"):
+        LPNRuntime(tmp_path / "missing.onnx")
+
+
+def test_eval_2d_prints_the_per_class_table(trained, tmp_path, capsys):
+    from semlaps.cli import main
+
+    model = tmp_path / "lpn.onnx"
+    export_onnx(load_model(trained / "last.pt"), model, SIZE, slots=2)
+    rc = main(["eval-2d", SPEC.format(seed=3), "--model", str(model), "--views", "1", "3", "--every", "2"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    header, *rows = out.strip().splitlines()
+    assert header.split() == ["class", "LPN-S", "LPN-M3"]
+    assert rows[-3].startswith("mIoU") and len(rows[-3].split()) == 3
+    assert any(r.startswith("wall") for r in rows)
