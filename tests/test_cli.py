@@ -47,11 +47,11 @@ def test_unwritable_output_is_one_clear_line(tmp_path):
     assert r.returncode == 1 and "at least one frame" in r.stderr
 
 
-def test_demo_maps_the_scene(tmp_path):
+def test_demo_maps_the_scene_with_oracle_labels(tmp_path):
     out = tmp_path / "demo"
-    r = semlaps("demo", "--frames", "20", "--out", str(out))
+    r = semlaps("demo", "--frames", "20", "--oracle-labels", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    m = re.search(r"oracle-label 3D mIoU ([0-9.]+)", r.stdout)
+    m = re.search(r"oracle labels 3D mIoU ([0-9.]+)", r.stdout)
     assert m and float(m.group(1)) > 90.0, r.stdout  # 96.6 measured over 60 frames
     for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "meta.json"):
         assert (out / name).is_file(), name

@@ -170,7 +170,7 @@ def test_onnx_matches_torch(trained, tmp_path, warp):
     step = FrameStep(model)
     for i, f in enumerate(frames):
         feed = rt._feed(*rt._prepare(f.color, f.depth, f.intrinsics), f.pose)
-        assert feed["prior_valid"].sum() == min(i, 2)
+        assert feed["prior_valid"].sum() == min(i, 2) and feed["prior_pose"].shape[1] == max(min(i, 2), 1)
         pred = rt(f)
         names = input_names(model)
         with torch.no_grad():
@@ -250,3 +250,8 @@ def test_eval_2d_prints_the_per_class_table(trained, tmp_path, capsys):
     assert header.split() == ["class", "LPN-S", "LPN-M3"]
     assert rows[-3].startswith("mIoU") and len(rows[-3].split()) == 3
     assert any(r.startswith("wall") for r in rows)
+
+
+def test_the_runtime_does_not_import_torch():
+    code = "import sys, semlaps.cli, semlaps.runtime, semlaps.eval2d; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

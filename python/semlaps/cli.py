@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from .cli_lpn import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
-from .mapping import evaluate_on_mesh, integrate_sequence
+from .mapping import evaluate_on_mesh, integrate_sequence, lpn_labeller, oracle_labeller
 from .meshes import write_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
 
@@ -73,10 +73,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     seq = _synthesise(args, out)
     sx, sy, _ = seq.scene.size
     print(f"\nDemo scene: {seq.scene.kind}, {sx:.1f} x {sy:.1f} m, {len(seq.scene.objects())} objects.")
-    # The networks are not wired in yet: the map fuses the scene's own labels (oracle).
+    labeller, source = _labeller(args)
     start = time.perf_counter()
-    with tqdm(total=len(seq), desc="mapping (oracle labels)", unit="frame") as bar:
-        vmap = integrate_sequence(seq, oracle_labels=True, progress=bar.update)
+    with tqdm(total=len(seq), desc=f"mapping ({source})", unit="frame") as bar:
+        vmap = integrate_sequence(seq, labeller=labeller, progress=bar.update)
     took = time.perf_counter() - start
     mesh = vmap.mesh(min_weight=2.0)
     write_mesh(out / "mesh.ply", mesh, color_by="label")
@@ -87,7 +87,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     result, coverage = evaluate_on_mesh(vmap, gt["vertices"], gt["labels"], mask=seen)
     print(f"map: {vmap.block_count} blocks, {len(mesh['faces'])} triangles, {1000 * took / len(seq):.1f} ms per frame")
     print(
-        f"oracle-label 3D mIoU {100 * result.miou:.1f} (mAcc {100 * result.macc:.1f}) on the {100 * coverage:.0f} % "
+        f"{source} 3D mIoU {100 * result.miou:.1f} (mAcc {100 * result.macc:.1f}) on the {100 * coverage:.0f} % "
         "of the ground-truth mesh the walk saw"
     )
     print("Look at:")
@@ -95,6 +95,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"  ground-truth mesh:  {out / seq.gt_mesh_name()}")
     print(f"  frames:             {out}/color, depth, pose, label-nyu40 (ScanNet layout)")
     return 0
+
+
+def _labeller(args: argparse.Namespace):
+    """The demo's source of class probabilities: the shipped LPN, or the scene's own
+    labels with --oracle-labels."""
+    if args.oracle_labels:
+        return oracle_labeller, "oracle labels"
+    from .runtime import LPNRuntime, ModelError
+
+    try:
+        runtime = LPNRuntime(args.model)
+    except (ModelError, ValueError) as e:
+        raise CliError(str(e)) from e
+    return lpn_labeller(runtime), f"{runtime.name}, {runtime.views} views"
 
 
 def cmd_oseg(args: argparse.Namespace) -> int:
@@ -135,11 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo",
         help="generate the built-in demo scene and map it",
-        description="Generates a synthetic room (seed 0), renders a short walk through it, builds the "
-        "semantic voxel map from it (with the scene's own labels until the networks exist), writes the "
-        "labelled mesh and the frames, and scores the map against the ground-truth mesh.",
+        description="Generates a synthetic room (seed 0), renders a short walk through it, labels the "
+        "frames with the shipped LPN (onnxruntime, CPU), fuses them into the semantic voxel map, writes "
+        "the labelled mesh and the frames, and scores the map against the ground-truth mesh. "
+        "(SegConvNet refinement is not part of the pipeline yet.)",
     )
     _add_synth_args(p, frames=60, width=320, height=240)
+    p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
+    p.add_argument("--oracle-labels", action="store_true", help="fuse the scene's own labels instead of the LPN's")
     p.add_argument("--out", default="semlaps-demo", help="output folder (default ./semlaps-demo)")
     p.set_defaults(func=cmd_demo)
 

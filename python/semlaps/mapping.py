@@ -1,19 +1,27 @@
 """Building a semantic voxel map from a sequence, and scoring it against a labelled mesh.
 
-Until the networks exist, labels can come from the dataset itself ("oracle" labels:
-its label images as one-hot probabilities), which exercises the mapping on its own.
+Class probabilities come from a *labeller*: the LPN (`lpn_labeller`, onnxruntime), or
+the dataset itself (`oracle_labeller`: its label images as one-hot probabilities), which
+exercises the mapping on its own.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import _core
 from .classes import NUM_CLASSES, nyu40_to_scannet20
-from .datasets.base import Dataset, DatasetError
+from .datasets.base import Dataset, DatasetError, Frame
 from .evaluation import Scores, confusion_matrix, scores
+
+if TYPE_CHECKING:
+    from .runtime import LPNRuntime
+
+Labeller = Callable[[Frame], np.ndarray]
+"""Frame -> (h, w, 21) float32 class probabilities (any resolution)."""
 
 
 def one_hot(labels: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
@@ -21,23 +29,34 @@ def one_hot(labels: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
     return np.eye(num_classes, dtype=np.float32)[labels]
 
 
+def oracle_labeller(frame: Frame) -> np.ndarray:
+    if frame.labels is None:
+        raise DatasetError(f"frame {frame.index} has no label image for oracle labels")
+    return one_hot(frame.labels)
+
+
+def lpn_labeller(runtime: LPNRuntime) -> Labeller:
+    """The LPN's probabilities; the runtime keeps its prior views between calls, so
+    frames must come in sequence order."""
+    return lambda frame: runtime(frame).probs
+
+
 def integrate_sequence(
     dataset: Dataset,
     voxel_size: float = 0.02,
-    oracle_labels: bool = False,
+    labeller: Labeller | None = None,
     every: int = 1,
+    label_every: int = 1,
     progress: Callable[[int], None] | None = None,
 ) -> _core.VoxelMap:
-    """Integrates every `every`-th frame of `dataset` into a new map; with
-    `oracle_labels`, also fuses the frames' own label images."""
+    """Integrates every `every`-th frame of `dataset` into a new map and, on every
+    `label_every`-th of those, fuses the `labeller`'s probabilities."""
     vmap = _core.VoxelMap(voxel_size=voxel_size)
-    for i in range(0, len(dataset), every):
+    for n, i in enumerate(range(0, len(dataset), every)):
         f = dataset[i]
         vmap.integrate(f.depth, f.intrinsics, f.pose, f.color)
-        if oracle_labels:
-            if f.labels is None:
-                raise DatasetError(f"{dataset.name}: frame {f.index} has no labels for --oracle-labels")
-            vmap.fuse(one_hot(f.labels), f.depth, f.intrinsics, f.pose)
+        if labeller is not None and n % label_every == 0:
+            vmap.fuse(labeller(f), f.depth, f.intrinsics, f.pose)
         if progress is not None:
             progress(1)
     return vmap

@@ -1,8 +1,10 @@
 """ONNX export of the per-frame LPN step.
 
 One graph does what runs for each new frame: the encoder of the current frame, the
-re-projection of up to M cached prior views (fixed slots; `prior_valid` says which are
-filled, so any number from 0 to M works), the fusion and the decoder. It returns the
+re-projection of the cached prior views, the fusion and the decoder. The slot axis of
+the prior inputs is dynamic, so the runtime passes only the views it uses (the cost
+grows with them); `prior_valid` marks filled slots, so an empty slot (all the runtime
+passes for a first frame) works too. `slots` M is the most the runtime keeps. It returns the
 class probabilities and the current frame's cache entry (its latent priors, or its
 stride-4 logits for late fusion), which the runtime keeps for later frames.
 
@@ -146,6 +148,7 @@ def export_onnx(
             output_names=output_names(model),
             opset_version=OPSET,
             dynamo=False,
+            dynamic_axes={name: {1: "slots"} for name in input_names(model) if name.startswith("prior")},
         )
     proto = onnx.load(str(tmp))
     entry = proto.metadata_props.add()

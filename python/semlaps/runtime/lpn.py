@@ -82,7 +82,8 @@ class LPNRuntime:
     """Runs an exported LPN over a sequence, one frame at a time.
 
     views: views per prediction (the frame itself + up to views-1 prior key-frames);
-    default: all the model's slots + 1. A single-view model always uses 1.
+    default 3 (LPN-M3, the paper's default), at most the model's slots + 1. A
+    single-view model always uses 1.
     """
 
     def __init__(
@@ -115,7 +116,7 @@ class LPNRuntime:
         self.levels = self.meta["cache"]
         max_views = self.slots + 1
         if views is None:
-            views = max_views
+            views = min(3, max_views)
         if not 1 <= views <= max_views:
             raise ValueError(f"{self.meta['name']} takes 1 to {max_views} views, got views={views}")
         if key_every < 1 or max_gap < 1:
@@ -123,7 +124,7 @@ class LPNRuntime:
         self.views, self.key_every, self.max_gap = views, key_every, max_gap
         self.max_jump_m, self.max_jump_deg = max_jump_m, max_jump_deg
         self.inputs = {i.name for i in self.session.get_inputs()}
-        self.buffer: deque[_KeyFrame] = deque(maxlen=max(self.slots, 1))
+        self.buffer: deque[_KeyFrame] = deque(maxlen=max(self.views - 1, 1))
         self._last: tuple[int, np.ndarray] | None = None
         self._count = 0
         self.resets = 0
@@ -160,8 +161,8 @@ class LPNRuntime:
 
     def _feed(self, rgb, depth, k, pose) -> dict[str, np.ndarray]:
         mh, mw = self.size
-        m = max(self.slots, 1)
         priors = list(self.buffer)[::-1][: self.views - 1]  # newest first
+        m = max(len(priors), 1)  # the slot axis is dynamic; one empty slot when there is none
         prior_depth = np.zeros((1, m, 1, mh, mw), np.float32)
         prior_pose = np.tile(np.eye(4, dtype=np.float32), (1, m, 1, 1))
         valid = np.zeros((1, m), np.float32)
@@ -196,7 +197,7 @@ class LPNRuntime:
         probs = outputs[0][0].transpose(1, 2, 0)
         used = 1 + min(len(self.buffer), self.views - 1)
         newest = self.buffer[-1].index if self.buffer else None
-        if self.slots and (newest is None or index - newest >= self.key_every):
+        if self.views > 1 and (newest is None or index - newest >= self.key_every):
             self.buffer.append(_KeyFrame(index, d[0], pose.astype(np.float32), [o[0] for o in outputs[1:]]))
         self._last = (index, pose)
         labels = probs.argmax(axis=2).astype(np.uint8)
