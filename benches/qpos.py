@@ -1,4 +1,4 @@
-"""Over-segmentation bench: batch QPOS (both merge rules) and Felzenszwalb on a synthetic
+"""Over-segmentation bench: batch QPOS (both merge rules), Felzenszwalb and supervoxels on a synthetic
 room mesh of about 100k vertices and on a Kinect-noise voxel map, with their quality
 (USE, OSE) against the instance ground truth, and incremental QPOS per key-frame.
 
@@ -46,6 +46,9 @@ def main() -> None:
         row(f"QPOS {rule}", ms, _core.segmentation_metrics(seg, truth, classes))
     seg, ms = timed(lambda: _core.felzenszwalb_mesh(v, f, k=0.01, min_size=30))
     row("Felzenszwalb k=0.01 min 30", ms, _core.segmentation_metrics(seg, truth, classes))
+    count = int(_core.qpos_mesh(v, f).max()) + 1
+    seg, ms = timed(lambda: _core.supervoxel_mesh(v, f, count))
+    row("supervoxels (Lin et al.), same count", ms, _core.segmentation_metrics(seg, truth, classes))
 
     seq = SyntheticSequence(seed=11, frames=121, width=320, height=240, sensor="kinect", kind="living")
     vmap, inc, per_frame = _core.VoxelMap(), _core.IncrementalQpos(), []
@@ -71,6 +74,9 @@ def main() -> None:
         row(f"QPOS {rule}", ms, _core.segmentation_metrics(seg, truth, classes))
     seg, ms = timed(lambda: _core.felzenszwalb_voxels(*args, k=1e-4, min_size=15))
     row("Felzenszwalb k=1e-4 min 15", ms, _core.segmentation_metrics(seg, truth, classes))
+    count = int(_core.qpos_voxels(*args).max()) + 1
+    seg, ms = timed(lambda: _core.supervoxel_voxels(*args, count))
+    row("supervoxels (Lin et al.), same count", ms, _core.segmentation_metrics(seg, truth, classes))
     vox, seg = inc.assignments()
     order = np.lexsort(s["voxels"].T[::-1])
     row(

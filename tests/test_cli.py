@@ -71,6 +71,10 @@ def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):
     assert len(segs["segIndices"]) == n_vertices
     ose = float(re.search(r"OSE ([0-9.]+) %", r.stdout).group(1))
     assert ose < 1.0, r.stdout
+    r = semlaps("oseg", str(mesh), "--method", "supervoxel")
+    assert r.returncode == 0, r.stderr
+    sv = json.loads((tmp_path / "room_vh_clean_2.supervoxel.segs.json").read_text())
+    assert max(sv["segIndices"]) + 1 == round(n_vertices / 60)
     r = semlaps("oseg", str(tmp_path / "missing.ply"))
     assert r.returncode == 1 and "file not found" in r.stderr and "Traceback" not in r.stderr
     (tmp_path / "bad.ply").write_text("not a ply")

@@ -1,4 +1,4 @@
-"""QPOS and the Felzenszwalb baseline on voxel maps and meshes of synthetic rooms."""
+"""QPOS and its baselines (Felzenszwalb, supervoxels) on voxel maps and meshes of synthetic rooms."""
 
 from __future__ import annotations
 
@@ -65,6 +65,20 @@ def test_qpos_beats_felzenszwalb_at_equal_segment_count(room):
     fh = felzenszwalb_at(args, q["segments"], truth, classes)
     assert q["use"] < fh["use"] and q["ose"] < fh["ose"], (q, fh)
     assert q["std_size"] < 0.5 * fh["std_size"], "QPOS segments are far more uniform in size"
+
+
+def test_qpos_against_the_supervoxel_baseline_at_equal_segment_count(room):
+    # Measured (living / bedroom / kitchen maps): QPOS USE 0.181 / 0.449 / 0.131 and OSE
+    # 0.019 / 0.048 / 0.013; supervoxels (Lin et al.) USE 0.178 / 0.551 / 0.159 and OSE
+    # 0.026 / 0.098 / 0.032. On this living room the supervoxels' USE is 2 % lower.
+    args, truth, classes = room
+    q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
+    sv_labels = _core.supervoxel_voxels(*args, segments=int(q["segments"]))
+    sv = _core.segmentation_metrics(sv_labels, truth, classes)
+    assert sv["segments"] == q["segments"], "the baseline reaches the requested count exactly"
+    assert q["ose"] < 0.8 * sv["ose"] and q["mismatch"] < sv["mismatch"], (q, sv)
+    assert q["use"] < 1.05 * sv["use"], (q, sv)
+    assert np.array_equal(sv_labels, _core.supervoxel_voxels(*args, segments=int(q["segments"])))
 
 
 def test_clean_synthetic_mesh_is_segmented_without_crossing_objects():

@@ -14,6 +14,8 @@ __all__ = [
     "apply_depth_noise",
     "felzenszwalb_mesh",
     "felzenszwalb_voxels",
+    "supervoxel_mesh",
+    "supervoxel_voxels",
     "label_components",
     "qpos_mesh",
     "qpos_voxels",
@@ -163,6 +165,14 @@ def felzenszwalb_voxels(
     normals: NDArray[np.float32],
     k: float = 0.01,
     min_size: int = 20,
+    connectivity: int = 26,
+) -> NDArray[np.uint32]: ...
+def supervoxel_mesh(vertices: NDArray[np.float32], faces: NDArray[np.int32], segments: int) -> NDArray[np.uint32]: ...
+def supervoxel_voxels(
+    voxels: NDArray[np.int64],
+    centers: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    segments: int,
     connectivity: int = 26,
 ) -> NDArray[np.uint32]: ...
 def segmentation_metrics(

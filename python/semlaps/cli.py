@@ -174,13 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "oseg",
-        help="over-segment a mesh (QPOS or Felzenszwalb) and score it",
+        help="over-segment a mesh (QPOS, Felzenszwalb or supervoxels) and score it",
         description="Over-segments a triangle mesh PLY and writes a ScanNet-style segs.json (segIndices). "
         "When the mesh has a per-vertex NYU40 'label' (ScanNet's *_vh_clean_2.labels.ply, or the "
         "generator's ground truth), prints the segment statistics, USE, OSE and the mismatched share.",
     )
     p.add_argument("mesh", help="triangle mesh (.ply)")
-    p.add_argument("--method", choices=("qpos", "felzenszwalb"), default="qpos", help="default qpos")
+    p.add_argument(
+        "--method",
+        choices=("qpos", "felzenszwalb", "supervoxel"),
+        default="qpos",
+        help="qpos (default), felzenszwalb, or supervoxel (Lin et al. 2018)",
+    )
     p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
     p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
     p.set_defaults(func=cmd_oseg)

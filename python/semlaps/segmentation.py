@@ -13,7 +13,7 @@ from plyfile import PlyData, PlyParseError
 from . import _core
 from .classes import nyu40_to_scannet20
 
-METHODS = ("qpos", "felzenszwalb")
+METHODS = ("qpos", "felzenszwalb", "supervoxel")
 
 
 class MeshError(ValueError):
@@ -51,6 +51,10 @@ def segment_mesh(mesh: dict[str, np.ndarray], method: str = "qpos", size: float 
         return _core.qpos_mesh(mesh["vertices"], mesh["faces"], expected_size=size, **kwargs)
     if method == "felzenszwalb":
         return _core.felzenszwalb_mesh(mesh["vertices"], mesh["faces"], min_size=max(int(size / 2), 1), **kwargs)
+    if method == "supervoxel":
+        # Lin et al. take a number of supervoxels: as many as segments of `size` elements.
+        count = max(round(len(mesh["vertices"]) / size), 1)
+        return _core.supervoxel_mesh(mesh["vertices"], mesh["faces"], count, **kwargs)
     raise ValueError(f"unknown method '{method}', expected one of: {', '.join(METHODS)}")
 
 

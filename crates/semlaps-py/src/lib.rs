@@ -252,6 +252,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::qpos_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(segment::felzenszwalb_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(segment::felzenszwalb_voxels, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::supervoxel_mesh, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::supervoxel_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segmentation_metrics, m)?)?;
     m.add_function(wrap_pyfunction!(segment::label_components, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segment_table_voxels, m)?)?;

@@ -6,7 +6,9 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use semlaps_core::segment::{felzenszwalb, incremental, metrics, qpos, table, Graph, MergeRule, QposConfig};
+use semlaps_core::segment::{
+    felzenszwalb, incremental, metrics, qpos, supervoxel, table, Graph, MergeRule, QposConfig,
+};
 
 use crate::run;
 
@@ -121,6 +123,36 @@ pub fn felzenszwalb_voxels<'py>(
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
     let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
     let labels = run(py, || felzenszwalb::segment(&Graph::from_voxels(&vox, &c, &n, connectivity)?, k, min_size))?;
+    Ok(Array1::from_vec(labels).into_pyarray(py))
+}
+
+/// Supervoxels of Lin et al. 2018 on a mesh (the paper's baseline), `segments` of them.
+#[pyfunction]
+#[pyo3(signature = (vertices, faces, segments))]
+pub fn supervoxel_mesh<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<'py, f32>,
+    faces: PyReadonlyArray2<'py, i32>,
+    segments: usize,
+) -> PyResult<Bound<'py, PyArray1<u32>>> {
+    let (v, f) = mesh_graph(&vertices, &faces)?;
+    let labels = run(py, || supervoxel::segment(&Graph::from_mesh(&v, &f)?, segments))?;
+    Ok(Array1::from_vec(labels).into_pyarray(py))
+}
+
+/// Supervoxels of Lin et al. 2018 on surface voxels, `segments` of them.
+#[pyfunction]
+#[pyo3(signature = (voxels, centers, normals, segments, connectivity=26))]
+pub fn supervoxel_voxels<'py>(
+    py: Python<'py>,
+    voxels: PyReadonlyArray2<'py, i64>,
+    centers: PyReadonlyArray2<'py, f32>,
+    normals: PyReadonlyArray2<'py, f32>,
+    segments: usize,
+    connectivity: u8,
+) -> PyResult<Bound<'py, PyArray1<u32>>> {
+    let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
+    let labels = run(py, || supervoxel::segment(&Graph::from_voxels(&vox, &c, &n, connectivity)?, segments))?;
     Ok(Array1::from_vec(labels).into_pyarray(py))
 }
 

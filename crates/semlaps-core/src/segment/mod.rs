@@ -6,6 +6,7 @@
 //! - [`qpos`]: quasi-planar over-segmentation (SeMLaPS): size-driven union-find merges
 //!   in edge-weight order, then a Mahalanobis + normal boundary clean-up;
 //! - [`felzenszwalb`]: the Felzenszwalb-Huttenlocher baseline on the same graph;
+//! - [`supervoxel`]: the supervoxel baseline of Lin et al. 2018 on the same graph;
 //! - [`metrics`]: under- and over-segmentation errors against ground truth.
 
 pub mod felzenszwalb;
@@ -14,6 +15,7 @@ pub mod incremental;
 pub mod metrics;
 pub mod qpos;
 pub mod stats;
+pub mod supervoxel;
 pub mod table;
 mod union_find;
 
