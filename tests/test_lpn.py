@@ -255,3 +255,35 @@ def test_eval_2d_prints_the_per_class_table(trained, tmp_path, capsys):
 def test_the_runtime_does_not_import_torch():
     code = "import sys, semlaps.cli, semlaps.runtime, semlaps.eval2d; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_enet_class_weights_follow_the_label_frequencies(tmp_path, capsys):
+    from semlaps.cli import main
+    from semlaps.train.lpn import enet_weights, load_class_weights
+
+    counts = np.zeros(21, np.int64)
+    counts[[0, 1, 2, 5]] = [1000, 600, 300, 100]
+    w = enet_weights(counts)
+    p = np.array([0.6, 0.3, 0.1])
+    np.testing.assert_allclose(w[[1, 2, 5]], 1 / np.log(1.02 + p), rtol=1e-6)
+    assert w[0] == 0 and w[5] > w[2] > w[1]
+    out = tmp_path / "w.json"
+    assert main(["class-weights", SPEC.format(seed=1), "--every", "4", "--out", str(out)]) == 0
+    assert "wall" in capsys.readouterr().out
+    weights = load_class_weights(out)
+    assert weights.shape == (21,) and weights[0] == 0 and (weights[1:] > 0).all()
+
+
+def test_backbone_weights_load_from_a_local_file(tmp_path):
+    from torchvision.models import mobilenet_v3_small
+
+    net = mobilenet_v3_small(weights=None)
+    path = tmp_path / "mnv3s.pth"
+    torch.save(net.state_dict(), path)
+    model = LPN(LPNConfig(backbone="small"), backbone_weights=path)
+    assert torch.equal(model.rgb.stages[0][1].block[0][0].weight, net.features[1].block[0][0].weight)
+    # The depth stem averages the RGB stem over its input channels.
+    stem = net.features[0][0].weight.mean(dim=1, keepdim=True)
+    assert torch.allclose(model.depth.stages[0][0][0].weight, stem)
+    with pytest.raises(ValueError, match="not MobileNetV3-Large"):
+        LPN(LPNConfig(backbone="large"), backbone_weights=path)

@@ -12,6 +12,7 @@ sequential runtime needs; `forward` is the N-view training pass.
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,10 +89,14 @@ class Encoder(nn.Module):
         super().__init__()
         net = BACKBONES[backbone](weights=None, dilated=True)
         if weights is not None:
-            state = torch.load(weights, map_location="cpu", weights_only=True)
-            missing, unexpected = net.load_state_dict(state, strict=False)
+            wrong = ValueError(f"{weights}: not MobileNetV3-{backbone.capitalize()} weights")
+            try:
+                state = torch.load(weights, map_location="cpu", weights_only=True)
+                missing, unexpected = net.load_state_dict(state, strict=False)
+            except (RuntimeError, OSError, pickle.UnpicklingError) as e:  # shape mismatch, unreadable file
+                raise wrong from e
             if [k for k in missing if k.startswith("features")] or unexpected:
-                raise ValueError(f"{weights}: not MobileNetV3-{backbone.capitalize()} weights")
+                raise wrong
         features = net.features[:-1]
         if in_channels != 3:
             stem = features[0][0]
