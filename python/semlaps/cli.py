@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from .cli_lpn import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
+from .cli_run import add_parsers as add_run_parsers
 from .mapping import evaluate_on_mesh, integrate_sequence, lpn_labeller, oracle_labeller
 from .meshes import write_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
@@ -189,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
     p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
     p.set_defaults(func=cmd_oseg)
+    add_run_parsers(sub)
     add_lpn_parsers(sub)
     return parser
 

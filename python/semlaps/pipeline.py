@@ -1,0 +1,239 @@
+"""The mapping pipeline: one `Mapper` that takes frames one at a time, and `run` for a
+whole sequence with its outputs on disk.
+
+Per frame the depth (+ colour) is integrated into the voxel map. On key-frames (every
+`key_every` frames) the LPN labels the frame (sequentially, reusing its cached prior
+views), the probabilities are fused into the map, and QPOS follows the map's changed
+blocks incrementally. (SegConvNet refinement is not wired in yet.) Every stage is
+timed on every frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from . import _core
+from .datasets.base import Dataset, Frame
+from .mapping import oracle_labeller
+from .meshes import write_mesh
+
+STAGES = ("integrate", "lpn", "fusion", "qpos")
+
+
+@dataclass
+class MapperConfig:
+    """Every setting of a run; `config.yaml` in a run's folder holds the one it used."""
+
+    voxel_size: float = 0.02
+    truncation_voxels: float = 4.0
+    min_depth: float = 0.1
+    max_depth: float = 8.0
+    key_every: int = 10  # frames between key-frames (LPN + fusion + QPOS)
+    lpn_model: str | None = None  # default: the shipped demo model
+    lpn_views: int = 3
+    lpn_key_every: int = 20  # frames between the LPN's cached prior views
+    device: str = "cpu"
+    threads: int | None = None
+    oracle_labels: bool = False  # fuse the dataset's own labels instead of the LPN's
+    qpos: bool = True
+    segment_size: float = 60.0
+    mesh_min_weight: float = 2.0
+    fusion_tolerance: float = 0.05
+
+    @classmethod
+    def load(cls, path: str | Path) -> MapperConfig:
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except (OSError, yaml.YAMLError) as e:
+            raise ValueError(f"{path}: cannot read the config ({e})") from e
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: the config must be a mapping of settings")
+        return cls().updated(data, str(path))
+
+    def updated(self, values: dict[str, Any], where: str = "config") -> MapperConfig:
+        known = {f.name: f for f in dataclasses.fields(self)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(known)}")
+        return dataclasses.replace(self, **values)
+
+    def dump(self, path: Path) -> None:
+        path.write_text(yaml.safe_dump(dataclasses.asdict(self), sort_keys=False))
+
+
+@dataclass
+class FrameResult:
+    index: int
+    key_frame: bool
+    labels: np.ndarray | None  # (H, W) uint8 on key-frames
+    ms: dict[str, float] = field(default_factory=dict)
+
+
+class Mapper:
+    """Builds the semantic map frame by frame; see the module doc."""
+
+    def __init__(self, config: MapperConfig | None = None):
+        self.config = cfg = config or MapperConfig()
+        if cfg.key_every < 1:
+            raise ValueError(f"key_every must be at least 1, got {cfg.key_every}")
+        self.map = _core.VoxelMap(
+            voxel_size=cfg.voxel_size,
+            truncation_voxels=cfg.truncation_voxels,
+            min_depth=cfg.min_depth,
+            max_depth=cfg.max_depth,
+        )
+        self.segments = _core.IncrementalQpos(expected_size=cfg.segment_size) if cfg.qpos else None
+        self.runtime = None
+        if not cfg.oracle_labels:
+            from .runtime import LPNRuntime
+
+            self.runtime = LPNRuntime(
+                cfg.lpn_model,
+                views=cfg.lpn_views,
+                key_every=cfg.lpn_key_every,
+                device=cfg.device,
+                threads=cfg.threads,
+            )
+        self.timings: list[dict[str, float]] = []
+        self._frames = 0
+        self._qpos_revision = 0
+
+    def step(self, frame: Frame) -> FrameResult:
+        cfg = self.config
+        key = self._frames % cfg.key_every == 0
+        self._frames += 1
+        ms = dict.fromkeys(STAGES, 0.0)
+        t = time.perf_counter()
+        self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
+        ms["integrate"] = _since(t)
+        labels = None
+        if key:
+            t = time.perf_counter()
+            if self.runtime is not None:
+                pred = self.runtime(frame)
+                probs, labels = pred.probs, pred.labels
+            else:
+                probs = oracle_labeller(frame)
+                labels = frame.labels
+            ms["lpn"] = _since(t)
+            t = time.perf_counter()
+            self.map.fuse(probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance)
+            ms["fusion"] = _since(t)
+            if self.segments is not None:
+                t = time.perf_counter()
+                blocks = self.map.changed_blocks(self._qpos_revision, neighbours=True)
+                self._qpos_revision = self.map.revision
+                s = self.map.surface(min_weight=cfg.mesh_min_weight, blocks=blocks)
+                self.segments.update(blocks, s["voxels"], s["centers"], s["normals"])
+                ms["qpos"] = _since(t)
+        ms["total"] = sum(ms[s] for s in STAGES)
+        self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
+        return FrameResult(frame.index, key, labels, ms)
+
+    def mesh(self) -> dict[str, np.ndarray]:
+        return self.map.mesh(min_weight=self.config.mesh_min_weight)
+
+    def timing_summary(self) -> dict[str, dict[str, float]]:
+        """Median and 90th percentile ms per stage, over all frames and over key-frames."""
+        out = {}
+        for subset, rows in (("all", self.timings), ("key", [r for r in self.timings if r["key_frame"]])):
+            for stage in (*STAGES, "total"):
+                values = [r[stage] for r in rows]
+                if values:
+                    out[f"{subset}:{stage}"] = {
+                        "median_ms": float(np.median(values)),
+                        "p90_ms": float(np.percentile(values, 90)),
+                    }
+        return out
+
+
+def _since(t: float) -> float:
+    return 1000.0 * (time.perf_counter() - t)
+
+
+def new_run_dir(out: Path) -> Path:
+    """OUT/<timestamp>/ and an OUT/latest link to it."""
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    run, n = out / stamp, 1
+    while run.exists():
+        run, n = out / f"{stamp}-{n}", n + 1
+    run.mkdir()
+    latest = out / "latest"
+    if latest.is_symlink() or latest.exists():
+        latest.unlink()
+    os.symlink(run.name, latest)
+    return run
+
+
+def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
+    """The map, meshes, segments, timing table and summary of a run (also after Ctrl-C)."""
+    mesh = mapper.mesh()
+    write_mesh(run / "mesh.ply", mesh, color_by="label")
+    write_mesh(run / "mesh_rgb.ply", mesh, color_by="rgb")
+    mapper.map.save(run / "map.semlaps")
+    if mapper.segments is not None:
+        voxels, seg = mapper.segments.assignments()
+        np.savez_compressed(run / "segments.npz", voxels=voxels, segments=seg)
+    if mapper.timings:
+        with open(run / "timing.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(mapper.timings[0]))
+            writer.writeheader()
+            writer.writerows(mapper.timings)
+    summary = {
+        "complete": complete,
+        "frames": len(mapper.timings),
+        "key_frames": int(sum(r["key_frame"] for r in mapper.timings)),
+        "blocks": mapper.map.block_count,
+        "triangles": len(mesh["faces"]),
+        "segments": mapper.segments.segment_count if mapper.segments is not None else None,
+        "labeller": "oracle" if mapper.runtime is None else mapper.runtime.name,
+        "timing": mapper.timing_summary(),
+    }
+    (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def run(
+    dataset: Dataset,
+    mapper: Mapper | MapperConfig,
+    out: Path,
+    frames: int | None = None,
+    save_labels: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[Path, dict[str, Any]]:
+    """Maps `dataset` (its first `frames` frames) into a new run folder under `out`.
+    On Ctrl-C the outputs so far are written before KeyboardInterrupt propagates."""
+    if isinstance(mapper, MapperConfig):
+        mapper = Mapper(mapper)
+    folder = new_run_dir(out)
+    mapper.config.dump(folder / "config.yaml")
+    if save_labels:
+        (folder / "labels").mkdir()
+    count = len(dataset) if frames is None else min(frames, len(dataset))
+    try:
+        for i in range(count):
+            f = dataset[i]
+            result = mapper.step(f)
+            if save_labels and result.labels is not None:
+                from PIL import Image
+
+                Image.fromarray(result.labels).save(folder / "labels" / f"{f.index:06d}.png")
+            if progress is not None:
+                progress(1)
+    except KeyboardInterrupt:
+        write_outputs(mapper, folder, complete=False)
+        raise
+    return folder, write_outputs(mapper, folder, complete=True)

@@ -1,0 +1,102 @@
+"""`semlaps run` and `semlaps eval` end to end, as a user runs them (subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from semlaps import _core
+from semlaps.synthetic import SyntheticSequence
+
+SPEC = "synthetic:seed=5,frames={frames},width=160,height=120,sensor=kinect"
+
+
+def semlaps(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "semlaps.cli", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def gt_mesh(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("gt") / "scene_vh_clean_2.labels.ply"
+    SyntheticSequence(seed=5, frames=1).scene.write_gt_mesh(path)
+    return path
+
+
+def test_run_with_oracle_labels_then_eval(tmp_path, gt_mesh):
+    out = tmp_path / "runs"
+    r = semlaps("run", SPEC.format(frames=40), "--oracle-labels", "--key-every", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    run = out / "latest"
+    for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "segments.npz", "timing.csv", "config.yaml"):
+        assert (run / name).is_file(), name
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["complete"] and summary["frames"] == 40 and summary["key_frames"] == 20
+    assert summary["segments"] > 10
+    assert "integrate" in r.stdout and "Hz" in r.stdout
+    assert "oracle_labels: true" in (run / "config.yaml").read_text()
+    seg = np.load(run / "segments.npz")
+    assert len(seg["voxels"]) == len(seg["segments"]) > 0
+    e = semlaps("eval", str(run), str(gt_mesh), "--observed-only", "--json")
+    assert e.returncode == 0, e.stderr
+    scores = json.loads(e.stdout)
+    assert scores["miou"] >= 0.9, scores  # oracle labels: the mapping itself loses little
+    assert 0 < scores["coverage"] < 1 and "wall" in scores["per_class"]
+    # Scored over the whole mesh, what the short walk never saw counts against it.
+    full = json.loads(semlaps("eval", str(run), str(gt_mesh), "--json").stdout)
+    assert full["miou"] < scores["miou"]
+    assert _core.VoxelMap.load(run / "map.semlaps").frame_count == 40
+
+
+def test_run_reads_settings_from_yaml_and_refuses_unknown_ones(tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("key_every: 5\nqpos: false\n")
+    out = tmp_path / "runs"
+    r = semlaps("run", SPEC.format(frames=10), "--oracle-labels", "--config", str(cfg), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "latest" / "summary.json").read_text())
+    assert summary["key_frames"] == 2 and summary["segments"] is None
+    cfg.write_text("key_evry: 5\n")
+    r = semlaps("run", SPEC.format(frames=10), "--config", str(cfg), "--out", str(out))
+    assert r.returncode == 1 and "unknown setting(s) key_evry" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_run_bad_inputs_give_a_clear_error(tmp_path):
+    cases = [
+        (("run", str(tmp_path / "missing"), "--out", str(tmp_path / "o")), "no such file or folder"),
+        (("run", str(tmp_path), "--out", str(tmp_path / "o")), "not a known dataset layout"),
+        (("run", SPEC.format(frames=2), "--model", str(tmp_path / "nope.onnx"), "--out", str(tmp_path)), "not found"),
+        (("eval", str(tmp_path), str(tmp_path / "gt.ply")), "not a run folder"),
+    ]
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    cases.append((("run", SPEC.format(frames=2), "--oracle-labels", "--out", str(blocker / "o")), "not writable"))
+    for args, message in cases:
+        r = semlaps(*args)
+        assert r.returncode == 1, (args, r.stderr)
+        assert message in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert r.stderr.startswith("semlaps: error: "), r.stderr
+
+
+def test_an_interrupted_run_leaves_readable_outputs(tmp_path):
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "semlaps.cli", "run", SPEC.format(frames=3000), "--oracle-labels", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "latest" / "config.yaml").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    summary = json.loads((out / "latest" / "summary.json").read_text())
+    assert not summary["complete"] and 0 < summary["frames"] < 3000
+    vmap = _core.VoxelMap.load(out / "latest" / "map.semlaps")
+    # The frame being processed at the interrupt may be integrated but not yet logged.
+    assert vmap.frame_count in (summary["frames"], summary["frames"] + 1)
