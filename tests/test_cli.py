@@ -49,13 +49,14 @@ def test_unwritable_output_is_one_clear_line(tmp_path):
 
 def test_demo_maps_the_scene_with_oracle_labels(tmp_path):
     out = tmp_path / "demo"
-    r = semlaps("demo", "--frames", "20", "--oracle-labels", "--out", str(out))
+    r = semlaps("demo", "--frames", "20", "--oracle-labels", "--key-every", "1", "--out", str(out))
     assert r.returncode == 0, r.stderr
     m = re.search(r"oracle labels 3D mIoU ([0-9.]+)", r.stdout)
     assert m and float(m.group(1)) > 90.0, r.stdout  # 96.6 measured over 60 frames
-    for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "meta.json"):
-        assert (out / name).is_file(), name
-    vmap = _core.VoxelMap.load(out / "map.semlaps")
+    assert (out / "meta.json").is_file()
+    for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "timing.csv", "segments.npz"):
+        assert (out / "runs" / "latest" / name).is_file(), name
+    vmap = _core.VoxelMap.load(out / "runs" / "latest" / "map.semlaps")
     assert vmap.frame_count == 20
 
 

@@ -2,7 +2,8 @@
 
 from ._core import __version__
 from .classes import CLASS_NAMES, NUM_CLASSES
-from .datasets import Dataset, DatasetError, Frame, open_dataset
+from .datasets import Dataset, DatasetError, Frame, iterate, open_dataset
+from .pipeline import Mapper, MapperConfig, run
 from .synthetic import SyntheticSequence
 
 __all__ = [
@@ -11,7 +12,11 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "Frame",
+    "Mapper",
+    "MapperConfig",
     "SyntheticSequence",
     "__version__",
+    "iterate",
     "open_dataset",
+    "run",
 ]

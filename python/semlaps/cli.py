@@ -12,8 +12,7 @@ from tqdm import tqdm
 from .cli_lpn import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
 from .cli_run import add_parsers as add_run_parsers
-from .mapping import evaluate_on_mesh, integrate_sequence, lpn_labeller, oracle_labeller
-from .meshes import write_mesh
+from .mapping import evaluate_on_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
 
 
@@ -70,46 +69,37 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .cli_run import timing_table
+    from .pipeline import Mapper, MapperConfig, run
+    from .runtime import ModelError
+
     out = Path(args.out)
     seq = _synthesise(args, out)
     sx, sy, _ = seq.scene.size
     print(f"\nDemo scene: {seq.scene.kind}, {sx:.1f} x {sy:.1f} m, {len(seq.scene.objects())} objects.")
-    labeller, source = _labeller(args)
-    start = time.perf_counter()
+    try:
+        config = MapperConfig(key_every=args.key_every, oracle_labels=args.oracle_labels, lpn_model=args.model)
+        mapper = Mapper(config)
+    except (ModelError, ValueError) as e:
+        raise CliError(str(e)) from e
+    source = "oracle labels" if mapper.runtime is None else f"{mapper.runtime.name}, {mapper.runtime.views} views"
     with tqdm(total=len(seq), desc=f"mapping ({source})", unit="frame") as bar:
-        vmap = integrate_sequence(seq, labeller=labeller, progress=bar.update)
-    took = time.perf_counter() - start
-    mesh = vmap.mesh(min_weight=2.0)
-    write_mesh(out / "mesh.ply", mesh, color_by="label")
-    write_mesh(out / "mesh_rgb.ply", mesh, color_by="rgb")
-    vmap.save(out / "map.semlaps")
+        folder, summary = run(seq, mapper, out / "runs", progress=bar.update)
     gt = seq.scene.gt_mesh()
     seen = seq.visible_vertices(gt["vertices"], every=5)
-    result, coverage = evaluate_on_mesh(vmap, gt["vertices"], gt["labels"], mask=seen)
-    print(f"map: {vmap.block_count} blocks, {len(mesh['faces'])} triangles, {1000 * took / len(seq):.1f} ms per frame")
+    result, coverage = evaluate_on_mesh(mapper.map, gt["vertices"], gt["labels"], mask=seen)
+    print(f"map: {summary['blocks']} blocks, {summary['triangles']} triangles, {summary['segments']} segments")
+    print(timing_table(summary["timing"]))
     print(
         f"{source} 3D mIoU {100 * result.miou:.1f} (mAcc {100 * result.macc:.1f}) on the {100 * coverage:.0f} % "
         "of the ground-truth mesh the walk saw"
     )
     print("Look at:")
-    print(f"  labelled map mesh:  {out / 'mesh.ply'}  (class colours; {out / 'mesh_rgb.ply'} in colour)")
+    print(f"  labelled map mesh:  {folder / 'mesh.ply'}  (class colours; mesh_rgb.ply beside it in colour)")
     print(f"  ground-truth mesh:  {out / seq.gt_mesh_name()}")
     print(f"  frames:             {out}/color, depth, pose, label-nyu40 (ScanNet layout)")
+    print(f"  score it yourself:  semlaps eval {out / 'runs' / 'latest'} {out / seq.gt_mesh_name()}")
     return 0
-
-
-def _labeller(args: argparse.Namespace):
-    """The demo's source of class probabilities: the shipped LPN, or the scene's own
-    labels with --oracle-labels."""
-    if args.oracle_labels:
-        return oracle_labeller, "oracle labels"
-    from .runtime import LPNRuntime, ModelError
-
-    try:
-        runtime = LPNRuntime(args.model)
-    except (ModelError, ValueError) as e:
-        raise CliError(str(e)) from e
-    return lpn_labeller(runtime), f"{runtime.name}, {runtime.views} views"
 
 
 def cmd_oseg(args: argparse.Namespace) -> int:
@@ -150,14 +140,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo",
         help="generate the built-in demo scene and map it",
-        description="Generates a synthetic room (seed 0), renders a short walk through it, labels the "
-        "frames with the shipped LPN (onnxruntime, CPU), fuses them into the semantic voxel map, writes "
-        "the labelled mesh and the frames, and scores the map against the ground-truth mesh. "
+        description="Generates a synthetic room (seed 0), renders a short walk through it and runs the "
+        "pipeline on it: depth integration, the shipped LPN (onnxruntime, CPU) on key-frames, Bayesian "
+        "fusion and incremental QPOS; writes the run folder (labelled mesh, map, segments, timing) and "
+        "the frames, prints the timing table and scores the map against the ground-truth mesh. "
         "(SegConvNet refinement is not part of the pipeline yet.)",
     )
     _add_synth_args(p, frames=60, width=320, height=240)
     p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
     p.add_argument("--oracle-labels", action="store_true", help="fuse the scene's own labels instead of the LPN's")
+    p.add_argument("--key-every", type=int, default=2, help="frames between key-frames (default 2)")
     p.add_argument("--out", default="semlaps-demo", help="output folder (default ./semlaps-demo)")
     p.set_defaults(func=cmd_demo)
 

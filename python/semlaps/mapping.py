@@ -1,14 +1,13 @@
 """Building a semantic voxel map from a sequence, and scoring it against a labelled mesh.
 
-Class probabilities come from a *labeller*: the LPN (`lpn_labeller`, onnxruntime), or
-the dataset itself (`oracle_labeller`: its label images as one-hot probabilities), which
-exercises the mapping on its own.
+Class probabilities come from a *labeller* (a function of the frame): the LPN runtime's,
+or the dataset's own (`oracle_labeller`: its label images as one-hot probabilities),
+which exercises the mapping on its own. `semlaps.pipeline` is the full real-time path.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,9 +15,6 @@ from . import _core
 from .classes import NUM_CLASSES, nyu40_to_scannet20
 from .datasets.base import Dataset, DatasetError, Frame
 from .evaluation import Scores, confusion_matrix, scores
-
-if TYPE_CHECKING:
-    from .runtime import LPNRuntime
 
 Labeller = Callable[[Frame], np.ndarray]
 """Frame -> (h, w, 21) float32 class probabilities (any resolution)."""
@@ -33,12 +29,6 @@ def oracle_labeller(frame: Frame) -> np.ndarray:
     if frame.labels is None:
         raise DatasetError(f"frame {frame.index} has no label image for oracle labels")
     return one_hot(frame.labels)
-
-
-def lpn_labeller(runtime: LPNRuntime) -> Labeller:
-    """The LPN's probabilities; the runtime keeps its prior views between calls, so
-    frames must come in sequence order."""
-    return lambda frame: runtime(frame).probs
 
 
 def integrate_sequence(

@@ -1,0 +1,45 @@
+"""Whole-pipeline speed: a synthetic sequence (Kinect noise) mapped with the shipped LPN,
+per-stage median ms on key-frames and the end-to-end frame rate, with the LPN on every
+frame and on every 10th.
+
+    python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480]
+    (after `maturin develop --release`)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from semlaps.pipeline import STAGES, Mapper, MapperConfig
+from semlaps.synthetic import SyntheticSequence
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--sizes", nargs="+", default=["320x240", "640x480"])
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
+    args = parser.parse_args()
+    print(f"{'size':8s} {'key every':>9s} " + " ".join(f"{s:>9s}" for s in STAGES) + f" {'key total':>9s} {'fps':>6s}")
+    for size in args.sizes:
+        w, h = (int(x) for x in size.split("x"))
+        seq = SyntheticSequence(seed=7, frames=args.frames, width=w, height=h, sensor="kinect")
+        frames = [seq[i] for i in range(len(seq))]  # rendering is not part of the pipeline
+        for key_every in (1, 10):
+            mapper = Mapper(MapperConfig(key_every=key_every, threads=args.threads))
+            start = time.perf_counter()
+            for f in frames:
+                mapper.step(f)
+            fps = len(frames) / (time.perf_counter() - start)
+            keys = [r for r in mapper.timings if r["key_frame"]]
+            medians = [np.median([r[s] for r in keys]) for s in STAGES]
+            total = np.median([r["total"] for r in keys])
+            cells = " ".join(f"{m:9.1f}" for m in medians)
+            print(f"{size:8s} {key_every:9d} {cells} {total:9.1f} {fps:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
