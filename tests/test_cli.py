@@ -60,6 +60,16 @@ def test_demo_maps_the_scene_with_oracle_labels(tmp_path):
     assert vmap.frame_count == 20
 
 
+def test_demo_maps_the_scene_with_the_shipped_lpn(tmp_path):
+    out = tmp_path / "demo"
+    r = semlaps("demo", "--frames", "20", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    m = re.search(r"lpn-small-rgbd, 3 views 3D mIoU ([0-9.]+)", r.stdout)
+    # Measured: 73.6 over 20 frames (60.1 over the default 60); the oracle labels give 96.
+    assert m and float(m.group(1)) > 55.0, r.stdout
+    assert "qpos" in r.stdout and "Hz median" in r.stdout
+
+
 def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):
     import json
 

@@ -17,7 +17,14 @@ from semlaps.models import LPN, LPNConfig  # noqa: E402
 from semlaps.models.export import FrameStep, export_onnx, input_names  # noqa: E402
 from semlaps.runtime import LPNRuntime, ModelError  # noqa: E402
 from semlaps.synthetic import SyntheticSequence  # noqa: E402
-from semlaps.train.lpn import CheckpointError, TrainOptions, load_checkpoint, load_model, train  # noqa: E402
+from semlaps.train.lpn import (  # noqa: E402
+    CheckpointError,
+    TrainOptions,
+    load_checkpoint,
+    load_model,
+    train,
+    with_warp,
+)
 from semlaps.train.samples import MultiViewSamples, view_groups  # noqa: E402
 
 SIZE = (96, 128)
@@ -159,11 +166,7 @@ def _frames(n: int = 4):
 
 @pytest.mark.parametrize("warp", ["backward", "splat"])
 def test_onnx_matches_torch(trained, tmp_path, warp):
-    model = load_model(trained / "last.pt")
-    if warp != model.config.warp:
-        swapped = LPN(LPNConfig.from_dict({**model.config.to_dict(), "warp": warp})).eval()
-        swapped.load_state_dict(model.state_dict())
-        model = swapped
+    model = with_warp(load_model(trained / "last.pt"), warp)
     path = export_onnx(model, tmp_path / f"lpn-{warp}.onnx", SIZE, slots=2)
     rt = LPNRuntime(path, views=3, key_every=1)
     frames = _frames(3)
@@ -287,3 +290,21 @@ def test_backbone_weights_load_from_a_local_file(tmp_path):
     assert torch.allclose(model.depth.stages[0][0][0].weight, stem)
     with pytest.raises(ValueError, match="not MobileNetV3-Large"):
         LPN(LPNConfig(backbone="large"), backbone_weights=path)
+
+
+def test_the_shipped_model_runs_on_the_real_hololens_sequence(hololens):
+    """Real data (540x360, resized to the model's 320x240): the runtime keeps prior views
+    across the walk and returns a distribution per pixel."""
+    from semlaps.datasets import open_dataset
+
+    ds = open_dataset(hololens)
+    # The camera moves about 8 cm per frame: key-frames every 4 frames, every 2nd frame run.
+    rt = LPNRuntime(key_every=4)  # the shipped demo model
+    assert rt.name == "lpn-small-rgbd" and rt.views == 3
+    used = []
+    for i in range(0, 24, 2):
+        pred = rt(ds[i])
+        used.append(pred.views)
+        assert pred.labels.shape == ds[i].depth.shape and pred.probs.shape == (240, 320, 21)
+        np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-4)
+    assert used[0] == 1 and max(used) == 3 and rt.resets == 0

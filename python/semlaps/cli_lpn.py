@@ -109,10 +109,12 @@ def cmd_train_lpn(args: argparse.Namespace) -> int:
 def cmd_export_lpn(args: argparse.Namespace) -> int:
     _need_torch("export-lpn")
     from .models.export import export_onnx
-    from .train.lpn import CheckpointError, load_model
+    from .train.lpn import CheckpointError, load_model, with_warp
 
     try:
         model = load_model(Path(args.checkpoint))
+        if args.warp and args.warp != model.config.warp:
+            model = with_warp(model, args.warp)
         path = export_onnx(model, Path(args.out), args.size, args.slots)
     except (CheckpointError, ValueError) as e:
         raise CliError(str(e)) from e
@@ -213,6 +215,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", required=True, help="ONNX file to write")
     p.add_argument("--size", type=_size, default=(240, 320), help="input HxW (default 240x320)")
     p.add_argument("--slots", type=int, default=6, help="prior-view slots M: up to M+1 views (default 6)")
+    p.add_argument(
+        "--warp", choices=("backward", "splat"), default=None, help="re-projection to export (default: as trained)"
+    )
     p.set_defaults(func=cmd_export_lpn)
 
     p = sub.add_parser(

@@ -138,6 +138,13 @@ def load_model(path: Path, expect: LPNConfig | None = None) -> LPN:
     return model.eval()
 
 
+def with_warp(model: LPN, warp: str) -> LPN:
+    """The same weights with the other re-projection (the warps have no parameters)."""
+    other = LPN(LPNConfig.from_dict({**model.config.to_dict(), "warp": warp}))
+    other.load_state_dict(model.state_dict())
+    return other.eval()
+
+
 # -- the loop ------------------------------------------------------------------------
 @dataclass
 class TrainOptions:
