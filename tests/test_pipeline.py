@@ -98,5 +98,4 @@ def test_an_interrupted_run_leaves_readable_outputs(tmp_path):
     summary = json.loads((out / "latest" / "summary.json").read_text())
     assert not summary["complete"] and 0 < summary["frames"] < 3000
     vmap = _core.VoxelMap.load(out / "latest" / "map.semlaps")
-    # The frame being processed at the interrupt may be integrated but not yet logged.
-    assert vmap.frame_count in (summary["frames"], summary["frames"] + 1)
+    assert vmap.frame_count == summary["frames"]  # the frame in progress was finished

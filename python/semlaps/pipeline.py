@@ -10,12 +10,15 @@ timed on every frame.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import os
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -206,6 +209,27 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
     return summary
 
 
+@contextlib.contextmanager
+def _stop_on_interrupt() -> Iterator[threading.Event]:
+    """While active, the first Ctrl-C only sets the event, so the loop can finish its
+    frame and write the outputs (an exception in the middle of a progress-bar update can
+    leave its lock held); a second Ctrl-C interrupts at once."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def first(signum, frame):
+        stop.set()
+        signal.signal(signal.SIGINT, previous)
+
+    previous = signal.signal(signal.SIGINT, first)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run(
     dataset: Dataset,
     mapper: Mapper | MapperConfig,
@@ -215,7 +239,8 @@ def run(
     progress: Callable[[int], None] | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """Maps `dataset` (its first `frames` frames) into a new run folder under `out`.
-    On Ctrl-C the outputs so far are written before KeyboardInterrupt propagates."""
+    On Ctrl-C the current frame is finished and the outputs so far are written before
+    KeyboardInterrupt is raised."""
     if isinstance(mapper, MapperConfig):
         mapper = Mapper(mapper)
     folder = new_run_dir(out)
@@ -223,7 +248,7 @@ def run(
     if save_labels:
         (folder / "labels").mkdir()
     count = len(dataset) if frames is None else min(frames, len(dataset))
-    try:
+    with _stop_on_interrupt() as stop:
         for i in range(count):
             f = dataset[i]
             result = mapper.step(f)
@@ -233,7 +258,9 @@ def run(
                 Image.fromarray(result.labels).save(folder / "labels" / f"{f.index:06d}.png")
             if progress is not None:
                 progress(1)
-    except KeyboardInterrupt:
+            if stop.is_set():
+                break
+    if stop.is_set():
         write_outputs(mapper, folder, complete=False)
-        raise
+        raise KeyboardInterrupt
     return folder, write_outputs(mapper, folder, complete=True)
