@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .cli_lpn import CliError
+from .cli_common import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
 from .cli_run import add_parsers as add_run_parsers
 from .mapping import evaluate_on_mesh

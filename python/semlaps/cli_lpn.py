@@ -7,45 +7,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .datasets import Dataset, DatasetError, open_dataset
-from .synthetic import expand_spec
-
-
-class CliError(Exception):
-    """An error to report as one line, without a traceback (shared with cli.py)."""
-
-
-def _size(text: str) -> tuple[int, int]:
-    """'240x320' -> (240, 320): height x width."""
-    try:
-        h, w = (int(x) for x in text.lower().split("x"))
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 240x320, got {text!r}") from e
-    return h, w
-
-
-def open_datasets(specs: list[str]) -> list[Dataset]:
-    out = []
-    try:
-        for spec in specs:
-            out.extend(open_dataset(s) for s in expand_spec(spec))
-    except (DatasetError, ValueError) as e:
-        raise CliError(str(e)) from e
-    return out
-
-
-def _need_torch(command: str) -> Any:
-    try:
-        import torch
-    except ImportError as e:
-        raise CliError(f"{command} needs torch: install the train extra, pip install 'semlaps[train]'") from e
-    return torch
+from .cli_common import CliError, need_torch, open_datasets, parse_size
+from .datasets import DatasetError
 
 
 def cmd_class_weights(args: argparse.Namespace) -> int:
     from .classes import CLASS_NAMES
 
-    _need_torch("class-weights")
+    need_torch("class-weights")
     from .train.lpn import enet_weights, label_histogram, save_class_weights
 
     datasets = open_datasets(args.data)
@@ -63,7 +32,7 @@ def cmd_class_weights(args: argparse.Namespace) -> int:
 
 
 def cmd_train_lpn(args: argparse.Namespace) -> int:
-    _need_torch("train-lpn")
+    need_torch("train-lpn")
     from .models.lpn import LPNConfig
     from .train.lpn import CheckpointError, TrainOptions, train
 
@@ -107,7 +76,7 @@ def cmd_train_lpn(args: argparse.Namespace) -> int:
 
 
 def cmd_export_lpn(args: argparse.Namespace) -> int:
-    _need_torch("export-lpn")
+    need_torch("export-lpn")
     from .models.export import export_onnx
     from .train.lpn import CheckpointError, load_model, with_warp
 
@@ -191,8 +160,8 @@ def add_parsers(sub: Any) -> None:
     )
     p.add_argument("--step", type=int, default=20, help="frames between sampled views (default 20)")
     p.add_argument("--window", type=int, default=80, help="how far neighbours may be, in frames (default 80)")
-    p.add_argument("--size", type=_size, default=(240, 320), help="frames are resized to HxW (default 240x320)")
-    p.add_argument("--crop", type=_size, default=None, help="random crop HxW after scaling (default: --size)")
+    p.add_argument("--size", type=parse_size, default=(240, 320), help="frames are resized to HxW (default 240x320)")
+    p.add_argument("--crop", type=parse_size, default=None, help="random crop HxW after scaling (default: --size)")
     p.add_argument("--epochs", type=int, default=20, help="default 20")
     p.add_argument("--batch-size", type=int, default=4, help="samples per step and process (default 4)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate of the one-cycle schedule")
@@ -213,7 +182,7 @@ def add_parsers(sub: Any) -> None:
     )
     p.add_argument("checkpoint", help="checkpoint from train-lpn (last.pt or best.pt)")
     p.add_argument("--out", required=True, help="ONNX file to write")
-    p.add_argument("--size", type=_size, default=(240, 320), help="input HxW (default 240x320)")
+    p.add_argument("--size", type=parse_size, default=(240, 320), help="input HxW (default 240x320)")
     p.add_argument("--slots", type=int, default=6, help="prior-view slots M: up to M+1 views (default 6)")
     p.add_argument(
         "--warp", choices=("backward", "splat"), default=None, help="re-projection to export (default: as trained)"

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_lpn import CliError
+from .cli_common import CliError
 from .datasets import LAYOUTS, DatasetError, open_dataset
 from .pipeline import STAGES, MapperConfig
 
