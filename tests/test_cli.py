@@ -65,7 +65,7 @@ def test_demo_maps_the_scene_with_the_shipped_lpn(tmp_path):
     r = semlaps("demo", "--frames", "20", "--out", str(out))
     assert r.returncode == 0, r.stderr
     m = re.search(r"lpn-small-rgbd, 3 views 3D mIoU ([0-9.]+)", r.stdout)
-    # Measured: 73.6 over 20 frames (60.1 over the default 60); the oracle labels give 96.
+    # Measured: 73.6 over 20 frames (63.4 over the default 60); the oracle labels give 96.8.
     assert m and float(m.group(1)) > 55.0, r.stdout
     assert "qpos" in r.stdout and "Hz median" in r.stdout
 

@@ -165,7 +165,12 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--epochs", type=int, default=20, help="default 20")
     p.add_argument("--batch-size", type=int, default=4, help="samples per step and process (default 4)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate of the one-cycle schedule")
-    p.add_argument("--aux", type=float, default=0.2, help="weight of the single-view auxiliary loss (default 0.2)")
+    p.add_argument(
+        "--aux",
+        type=float,
+        default=0.2,
+        help="weight of the single-view auxiliary loss (default 0.2, the paper's; 1.0 did better in short runs)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="stop this run after N steps (resume later)")
     p.add_argument("--class-weights", default=None, help="JSON from class-weights (default: computed now)")
     p.add_argument("--backbone-weights", default=None, help="torchvision MobileNetV3 ImageNet state dict (.pth)")
