@@ -1,0 +1,161 @@
+"""SegConvNet (paper, "Segment-Convolutional Network"): convolution over segments and
+their K nearest segments, with a kernel computed from view-invariant geometry.
+
+A layer computes, for segment x with neighbours N(x) (self included),
+    SF_out(x) = sum_{y in N(x)} W(s_y - s_x, phi_xy) * Phi(SF_in(y))
+in PointConv's efficient form: W gives M weights per neighbour, Phi gives C features,
+their per-neighbour outer products are summed over N(x) and a linear map takes the
+M x C result to the output channels.
+
+Segments come as flat tensors (several scenes concatenated; neighbour indices already
+offset): centres (S, 3), unit normals (S, 3), covariances (S, 3, 3), features (S, F)
+and neighbours (S, K) with each segment first in its own list.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..classes import NUM_CLASSES
+
+PHI_DIM = 10
+_EPS = 1e-9
+
+
+def pair_features(
+    centres: torch.Tensor, normals: torch.Tensor, covariances: torch.Tensor, neighbours: torch.Tensor
+) -> torch.Tensor:
+    """phi_xy (S, K, 10) for every segment x and neighbour y:
+    [n_x.n_y, r^.n_x, r^.n_y, n_y.v, n_y.w, r.n_x, r.(n_y x n_x), |r|, sigma_x, sigma_y]
+    with r = s_y - s_x, r^ = r/|r|, (r^, v, w) the orthonormal frame Gram-Schmidt builds
+    from r^ and n_x (w = r^ x v), and sigma = sqrt(r^T Sigma r^), the spread of each
+    segment along r^. All terms are invariant to rotating and moving the scene.
+
+    Where r = 0 (the segment itself, or a coincident one) r^ is taken as 0, v as n_x and
+    w as 0, so the row is [n_x.n_y, 0, 0, n_x.n_y, 0, 0, 0, 0, 0, 0]: finite, no NaN.
+    Where n_x is parallel to r^, v is any unit vector perpendicular to r^ (chosen from
+    the coordinate axes), so phi stays finite (n_y.v and n_y.w then depend on that choice).
+    """
+    nx = normals[:, None, :].expand(-1, neighbours.shape[1], -1)
+    ny = normals[neighbours]
+    r = centres[neighbours] - centres[:, None, :]
+    dist = r.norm(dim=-1, keepdim=True)
+    has_r = dist > 1e-9
+    r_hat = torch.where(has_r, r / dist.clamp(min=_EPS), torch.zeros_like(r))
+    # v: n_x without its r^ component; if that vanishes, an axis perpendicular to r^.
+    v = nx - (nx * r_hat).sum(-1, keepdim=True) * r_hat
+    v_norm = v.norm(dim=-1, keepdim=True)
+    axis = torch.zeros_like(r_hat)
+    axis.scatter_(-1, r_hat.abs().argmin(dim=-1, keepdim=True), 1.0)
+    fallback = axis - (axis * r_hat).sum(-1, keepdim=True) * r_hat
+    fallback = fallback / fallback.norm(dim=-1, keepdim=True).clamp(min=_EPS)
+    v = torch.where(v_norm > 1e-6, v / v_norm.clamp(min=_EPS), fallback)
+    v = torch.where(has_r, v, nx)
+    w = torch.where(has_r, torch.cross(r_hat, v, dim=-1), torch.zeros_like(v))
+
+    def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return (a * b).sum(-1)
+
+    def spread(cov: torch.Tensor) -> torch.Tensor:
+        q = torch.einsum("skc,skcd,skd->sk", r_hat, cov, r_hat)
+        return q.clamp(min=0.0).sqrt()
+
+    cov_x = covariances[:, None].expand(-1, neighbours.shape[1], -1, -1)
+    cov_y = covariances[neighbours]
+    return torch.stack(
+        [
+            dot(nx, ny),
+            dot(r_hat, nx),
+            dot(r_hat, ny),
+            dot(ny, v),
+            dot(ny, w),
+            dot(r, nx),
+            dot(r, torch.cross(ny, nx, dim=-1)),
+            dist[..., 0],
+            spread(cov_x),
+            spread(cov_y),
+        ],
+        dim=-1,
+    )
+
+
+def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, cout))
+
+
+@dataclass(frozen=True)
+class SegConvConfig:
+    """The architecture and the paper's ablation switches."""
+
+    in_features: int = NUM_CLASSES + 9  # mean class probabilities + colour, centre, normal
+    channels: int = 64
+    layers: int = 3
+    kernel_weights: int = 8  # M: W's outputs (its hidden size is 8 as well)
+    num_classes: int = NUM_CLASSES
+    view_invariant: bool = True  # feed phi to W (else only s_y - s_x)
+    directional_variances: bool = True  # keep sigma_x, sigma_y in phi
+    geometric_inputs: bool = True  # the 9-D geometric input features (else probabilities only)
+
+    @property
+    def kernel_inputs(self) -> int:
+        phi = PHI_DIM if self.directional_variances else PHI_DIM - 2
+        return 3 + (phi if self.view_invariant else 0)
+
+
+class SegConv(nn.Module):
+    """One segment-convolution layer (see the module doc)."""
+
+    def __init__(self, cin: int, cout: int, kernel_inputs: int, m: int = 8, hidden: int = 64):
+        super().__init__()
+        self.weight_net = _mlp(kernel_inputs, 8, m)
+        self.feature_net = _mlp(cin, hidden, hidden)
+        self.out = nn.Linear(m * hidden, cout)
+        self.norm = nn.LayerNorm(cout)
+
+    def forward(self, features: torch.Tensor, kernel_in: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        weights = self.weight_net(kernel_in)  # (S, K, M)
+        values = self.feature_net(features)[neighbours]  # (S, K, C)
+        mixed = torch.einsum("skm,skc->smc", weights, values).flatten(1)  # (S, M*C)
+        return torch.relu(self.norm(self.out(mixed)))
+
+
+class SegConvNet(nn.Module):
+    def __init__(self, config: SegConvConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or SegConvConfig()
+        cin = cfg.in_features if cfg.geometric_inputs else cfg.num_classes
+        layers, c = [], cin
+        for _ in range(cfg.layers):
+            layers.append(SegConv(c, cfg.channels, cfg.kernel_inputs, cfg.kernel_weights))
+            c = cfg.channels
+        self.layers = nn.ModuleList(layers)
+        self.classifier = nn.Linear(c, cfg.num_classes)
+
+    def kernel_inputs(self, centres, normals, covariances, neighbours) -> torch.Tensor:
+        rel = centres[neighbours] - centres[:, None, :]
+        if not self.config.view_invariant:
+            return rel
+        phi = pair_features(centres, normals, covariances, neighbours)
+        if not self.config.directional_variances:
+            phi = phi[..., : PHI_DIM - 2]
+        return torch.cat([rel, phi], dim=-1)
+
+    def forward(self, features, centres, normals, covariances, neighbours) -> torch.Tensor:
+        """Logits (S, classes). `features` (S, in_features): probabilities first, then the
+        9 geometric values (dropped when the config says so)."""
+        if features.shape[1] != self.config.in_features:
+            raise ValueError(f"expected {self.config.in_features} features per segment, got {features.shape[1]}")
+        if neighbours.shape[0] != features.shape[0]:
+            raise ValueError(f"{neighbours.shape[0]} neighbour lists for {features.shape[0]} segments")
+        if neighbours.numel() and (neighbours.min() < 0 or neighbours.max() >= features.shape[0]):
+            raise ValueError("neighbour indices must lie in 0..S-1")
+        if not torch.isfinite(covariances).all():
+            raise ValueError("segment covariances must be finite")
+        x = features if self.config.geometric_inputs else features[:, : self.config.num_classes]
+        kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours)
+        for layer in self.layers:
+            x = layer(x, kernel_in, neighbours)
+        return self.classifier(x)

@@ -1,0 +1,105 @@
+"""SegConvNet: the pair features phi_xy against hand-computed values and under rotation,
+the network's shapes, ablations, training and bad inputs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+torch = pytest.importorskip("torch", reason="SegConvNet needs the train extra (torch)")
+
+from semlaps.models.segconv import SegConvConfig, SegConvNet, pair_features  # noqa: E402
+
+
+def test_pair_features_match_hand_computed_values():
+    centres = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 1.0]])
+    normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    cov = torch.stack([torch.diag(torch.tensor([4.0, 1.0, 1.0])), torch.diag(torch.tensor([0.25, 1.0, 9.0]))])
+    phi = pair_features(centres, normals, cov, torch.tensor([[0, 1], [1, 0]]))
+    s2 = math.sqrt(2.0)
+    # x = 0, y = 1: r = (1, 0, 1), r^ = r/sqrt2, v = (-1, 0, 1)/sqrt2, w = r^ x v = (0, -1, 0).
+    expected = [0.0, 1 / s2, 0.0, 0.0, -1.0, 1.0, 1.0, s2, math.sqrt(2.5), math.sqrt(4.625)]
+    torch.testing.assert_close(phi[0, 1], torch.tensor(expected), atol=1e-6, rtol=0)
+    # The segment itself: finite, by the documented convention.
+    torch.testing.assert_close(phi[0, 0], torch.tensor([1.0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0]))
+    assert torch.isfinite(phi).all()
+
+
+def _random_segments(n: int, k: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(n, 3, generator=g, dtype=torch.float64) * 4
+    normals = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)
+    a = torch.randn(n, 3, 3, generator=g, dtype=torch.float64) * 0.1
+    cov = a @ a.transpose(1, 2)
+    d = torch.cdist(centres, centres)
+    neighbours = d.argsort(dim=1)[:, :k]  # self first (distance 0)
+    return centres, normals, cov, neighbours
+
+
+def test_pair_features_do_not_change_when_the_scene_rotates_and_moves():
+    centres, normals, cov, nb = _random_segments(50, 8)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3)))
+    rot = q * torch.sign(torch.det(q))  # a proper rotation
+    moved = pair_features(centres @ rot.T + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64), normals @ rot.T,
+                          rot @ cov @ rot.T, nb)  # fmt: skip
+    torch.testing.assert_close(moved, pair_features(centres, normals, cov, nb), atol=1e-9, rtol=1e-9)
+    # Parallel n_x and r^ (a degenerate frame) stay finite.
+    c = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    n = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    assert torch.isfinite(pair_features(c, n, torch.zeros(2, 3, 3), torch.tensor([[0, 1], [1, 0]]))).all()
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        SegConvConfig(),
+        SegConvConfig(view_invariant=False),
+        SegConvConfig(directional_variances=False),
+        SegConvConfig(geometric_inputs=False),
+    ],
+    ids=["full", "no-vi", "no-sigma", "no-geometry"],
+)
+def test_segconvnet_predicts_each_segment(config):
+    centres, normals, cov, nb = _random_segments(40, 16)
+    features = torch.rand(40, config.in_features)
+    net = SegConvNet(config)
+    logits = net(features, centres.float(), normals.float(), cov.float(), nb)
+    assert logits.shape == (40, 21) and torch.isfinite(logits).all()
+    logits.sum().backward()
+    assert all(p.grad is not None for p in net.parameters())
+
+
+def test_a_few_steps_learn_labels_from_geometry():
+    """Horizontal segments are floor (2), vertical ones wall (1): learnable from normals."""
+    centres, normals, cov, nb = _random_segments(200, 16, seed=5)
+    vertical = normals[:, 2].abs() < 0.7
+    labels = torch.where(vertical, torch.tensor(1), torch.tensor(2))
+    features = torch.cat([torch.full((200, 21), 1 / 21), torch.rand(200, 3), centres, normals], dim=1).float()
+    net = SegConvNet()
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    args = (features, centres.float(), normals.float(), cov.float(), nb)
+    losses = []
+    for _ in range(150):
+        loss = torch.nn.functional.cross_entropy(net(*args), labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.3 * losses[0], losses[::30]
+    assert (net(*args).argmax(1) == labels).float().mean() > 0.9
+
+
+def test_bad_inputs_are_refused():
+    centres, normals, cov, nb = _random_segments(10, 4)
+    net = SegConvNet()
+    f = torch.rand(10, 30)
+    c, n, s = centres.float(), normals.float(), cov.float()
+    with pytest.raises(ValueError, match="neighbour indices"):
+        net(f, c, n, s, nb + 10)
+    bad = s.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        net(f, c, n, bad, nb)
+    with pytest.raises(ValueError, match="features per segment"):
+        net(f[:, :20], c, n, s, nb)
