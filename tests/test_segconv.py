@@ -103,3 +103,27 @@ def test_bad_inputs_are_refused():
         net(f, c, n, bad, nb)
     with pytest.raises(ValueError, match="features per segment"):
         net(f[:, :20], c, n, s, nb)
+
+
+def test_segconvnet_runs_on_the_segments_of_a_real_map():
+    import numpy as np
+
+    from semlaps import _core
+    from semlaps.mapping import integrate_sequence, oracle_labeller
+    from semlaps.segments import segconv_inputs
+    from semlaps.synthetic import SyntheticSequence
+
+    seq = SyntheticSequence(seed=3, frames=20, width=160, height=120, sensor="kinect")
+    s = integrate_sequence(seq, labeller=oracle_labeller, every=2).surface(min_weight=2.0)
+    seg = _core.qpos_voxels(s["voxels"], s["centers"], s["normals"])
+    table = _core.segment_table_voxels(s["voxels"], s["centers"], s["normals"], s["colors"], seg, s["probs"], k=16)
+    x = segconv_inputs(table)
+    assert x["features"].shape == (seg.max() + 1, 30)
+    np.testing.assert_allclose(x["features"][:, :21].sum(axis=1), 1.0, atol=1e-4)
+    assert (x["neighbours"][:, 0] == np.arange(len(x["neighbours"]))).all()
+    names = ("features", "centres", "normals", "covariances", "neighbours")
+    logits = SegConvNet()(*(torch.from_numpy(x[k]) for k in names))
+    assert logits.shape == (seg.max() + 1, 21) and torch.isfinite(logits).all()
+    # More neighbours than segments is refused by the table, with the counts.
+    with pytest.raises(ValueError, match="neighbours asked for"):
+        _core.segment_table_voxels(s["voxels"], s["centers"], s["normals"], s["colors"], seg, k=10_000)
