@@ -127,3 +127,31 @@ def test_segconvnet_runs_on_the_segments_of_a_real_map():
     # More neighbours than segments is refused by the table, with the counts.
     with pytest.raises(ValueError, match="neighbours asked for"):
         _core.segment_table_voxels(s["voxels"], s["centers"], s["normals"], s["colors"], seg, k=10_000)
+
+
+def test_onnx_export_matches_torch_for_any_number_of_segments(tmp_path):
+    import numpy as np
+
+    from semlaps.models.segconv import export_onnx
+    from semlaps.runtime.segconv import SegConvRuntime
+
+    net = SegConvNet().eval()
+    path = tmp_path / "segconv.onnx"
+    export_onnx(net, path, k=16)
+    rt = SegConvRuntime(path)
+    for n in (20, 300):
+        c, nrm, cov, nb = _random_segments(n, 16, seed=n)
+        x = {
+            "features": np.random.default_rng(n).random((n, 30), dtype=np.float32),
+            "centres": c.float().numpy(),
+            "normals": nrm.float().numpy(),
+            "covariances": cov.float().numpy(),
+            "neighbours": nb.numpy(),
+        }
+        with torch.no_grad():
+            names = ("features", "centres", "normals", "covariances", "neighbours")
+            expected = torch.softmax(net(*(torch.from_numpy(x[k]) for k in names)), dim=1).numpy()
+        assert np.abs(rt(x) - expected).max() < 1e-4
+    x["neighbours"] = x["neighbours"][:, :8]
+    with pytest.raises(ValueError, match="K = 16"):
+        rt(x)

@@ -14,6 +14,9 @@ and neighbours (S, K) with each segment first in its own list.
 
 from __future__ import annotations
 
+import json
+import os
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -159,3 +162,45 @@ class SegConvNet(nn.Module):
         for layer in self.layers:
             x = layer(x, kernel_in, neighbours)
         return self.classifier(x)
+
+
+INPUT_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
+ONNX_FORMAT = "semlaps-segconv-onnx"
+
+
+def export_onnx(model: SegConvNet, path: str | os.PathLike[str], k: int = 16) -> None:
+    """Writes `model` as ONNX with a dynamic number of segments (K is fixed at `k`) and
+    the config in the metadata (key `semlaps`). The input checks of `forward` are not
+    part of the graph: the runtime makes them."""
+    import onnx
+
+    model = model.eval()
+    s = max(k, 2)
+    centres = torch.rand(s, 3)
+    example = (
+        torch.rand(s, model.config.in_features),
+        centres,
+        torch.nn.functional.normalize(torch.randn(s, 3), dim=1),
+        torch.eye(3).expand(s, 3, 3) * 0.01,
+        torch.cdist(centres, centres).argsort(1)[:, :k],
+    )
+    tmp = str(path) + ".tmp"
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            model,
+            example,
+            tmp,
+            input_names=list(INPUT_NAMES),
+            output_names=["logits"],
+            opset_version=18,
+            dynamo=False,
+            dynamic_axes={name: {0: "segments"} for name in (*INPUT_NAMES, "logits")},
+        )
+    proto = onnx.load(tmp)
+    entry = proto.metadata_props.add()
+    config = {f: getattr(model.config, f) for f in model.config.__dataclass_fields__}
+    entry.key, entry.value = "semlaps", json.dumps({"format": ONNX_FORMAT, "config": config, "k": k})
+    onnx.save(proto, str(path))
+    os.remove(tmp)
