@@ -249,18 +249,36 @@ def run(
         (folder / "labels").mkdir()
     count = len(dataset) if frames is None else min(frames, len(dataset))
     with _stop_on_interrupt() as stop:
-        for i in range(count):
-            f = dataset[i]
-            result = mapper.step(f)
-            if save_labels and result.labels is not None:
-                from PIL import Image
-
-                Image.fromarray(result.labels).save(folder / "labels" / f"{f.index:06d}.png")
-            if progress is not None:
-                progress(1)
-            if stop.is_set():
-                break
+        try:
+            _map_frames(dataset, mapper, folder, count, save_labels, progress, stop)
+        except Exception:
+            # A bad frame midway (unreadable file, broken pose) keeps what was mapped.
+            if mapper.timings:
+                write_outputs(mapper, folder, complete=False)
+            raise
     if stop.is_set():
         write_outputs(mapper, folder, complete=False)
         raise KeyboardInterrupt
     return folder, write_outputs(mapper, folder, complete=True)
+
+
+def _map_frames(
+    dataset: Dataset,
+    mapper: Mapper,
+    folder: Path,
+    count: int,
+    save_labels: bool,
+    progress: Callable[[int], None] | None,
+    stop: threading.Event,
+) -> None:
+    for i in range(count):
+        f = dataset[i]
+        result = mapper.step(f)
+        if save_labels and result.labels is not None:
+            from PIL import Image
+
+            Image.fromarray(result.labels).save(folder / "labels" / f"{f.index:06d}.png")
+        if progress is not None:
+            progress(1)
+        if stop.is_set():
+            break

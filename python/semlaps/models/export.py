@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -118,13 +119,50 @@ def metadata(model: LPN, size: tuple[int, int], slots: int, extra: dict[str, Any
     }
 
 
+def write_onnx(
+    module: nn.Module,
+    example: tuple[torch.Tensor, ...],
+    path: Path,
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    dynamic_axes: dict[str, dict[int, str]],
+    meta: dict[str, Any],
+) -> None:
+    """Exports `module` (in eval mode) to `path` with `meta` as JSON under the metadata
+    key `semlaps`; written to a temporary file first, so a failed export leaves nothing."""
+    import onnx
+
+    path = Path(path)
+    tmp = path.with_suffix(".tmp.onnx")
+    try:
+        # The TorchScript exporter (dynamo=False) needs no onnxscript; its tracer warns
+        # about the shape checks and constants, which are constant for a fixed input size.
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.onnx.export(
+                module,
+                example,
+                str(tmp),
+                input_names=list(inputs),
+                output_names=list(outputs),
+                opset_version=OPSET,
+                dynamo=False,
+                dynamic_axes=dynamic_axes,
+            )
+        proto = onnx.load(str(tmp))
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = "semlaps", json.dumps(meta)
+        onnx.save(proto, str(path))
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def export_onnx(
     model: LPN, path: Path, size: tuple[int, int] = (240, 320), slots: int = 6, extra: dict[str, Any] | None = None
 ) -> Path:
     """Writes the per-frame step of `model` for `size` (H, W) inputs and `slots` prior
     views (0 for a single-view model) to `path`."""
-    import onnx
-
     h, w = size
     if h % 16 or w % 16:
         raise ValueError(f"export size must be a multiple of 16 in both directions, got {w}x{h}")
@@ -133,26 +171,13 @@ def export_onnx(
     elif slots < 1:
         raise ValueError(f"a multi-view model needs at least one prior slot, got {slots}")
     step = FrameStep(model).eval()  # the exporter restores this mode afterwards
-    path = Path(path)
-    tmp = path.with_suffix(".tmp.onnx")
-    # The TorchScript exporter (dynamo=False) needs no onnxscript; its tracer warns
-    # about the shape checks and constants, which are constant for a fixed input size.
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            step,
-            example_inputs(model, size, max(slots, 1) if slots else 0),
-            str(tmp),
-            input_names=input_names(model),
-            output_names=output_names(model),
-            opset_version=OPSET,
-            dynamo=False,
-            dynamic_axes={name: {1: "slots"} for name in input_names(model) if name.startswith("prior")},
-        )
-    proto = onnx.load(str(tmp))
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = "semlaps", json.dumps(metadata(model, size, slots, extra))
-    onnx.save(proto, str(path))
-    tmp.unlink()
+    write_onnx(
+        step,
+        example_inputs(model, size, max(slots, 1) if slots else 0),
+        Path(path),
+        input_names(model),
+        output_names(model),
+        {name: {1: "slots"} for name in input_names(model) if name.startswith("prior")},
+        metadata(model, size, slots, extra),
+    )
     return path

@@ -14,10 +14,9 @@ and neighbours (S, K) with each segment first in its own list.
 
 from __future__ import annotations
 
-import json
 import os
-import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -172,7 +171,7 @@ def export_onnx(model: SegConvNet, path: str | os.PathLike[str], k: int = 16) ->
     """Writes `model` as ONNX with a dynamic number of segments (K is fixed at `k`) and
     the config in the metadata (key `semlaps`). The input checks of `forward` are not
     part of the graph: the runtime makes them."""
-    import onnx
+    from .export import write_onnx
 
     model = model.eval()
     s = max(k, 2)
@@ -184,23 +183,13 @@ def export_onnx(model: SegConvNet, path: str | os.PathLike[str], k: int = 16) ->
         torch.eye(3).expand(s, 3, 3) * 0.01,
         torch.cdist(centres, centres).argsort(1)[:, :k],
     )
-    tmp = str(path) + ".tmp"
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            model,
-            example,
-            tmp,
-            input_names=list(INPUT_NAMES),
-            output_names=["logits"],
-            opset_version=18,
-            dynamo=False,
-            dynamic_axes={name: {0: "segments"} for name in (*INPUT_NAMES, "logits")},
-        )
-    proto = onnx.load(tmp)
-    entry = proto.metadata_props.add()
     config = {f: getattr(model.config, f) for f in model.config.__dataclass_fields__}
-    entry.key, entry.value = "semlaps", json.dumps({"format": ONNX_FORMAT, "config": config, "k": k})
-    onnx.save(proto, str(path))
-    os.remove(tmp)
+    write_onnx(
+        model,
+        example,
+        Path(path),
+        INPUT_NAMES,
+        ["logits"],
+        {name: {0: "segments"} for name in (*INPUT_NAMES, "logits")},
+        {"format": ONNX_FORMAT, "config": config, "k": k},
+    )

@@ -68,6 +68,20 @@ def available_providers(device: str = "cpu") -> list[str]:
     return ["CPUExecutionProvider"]
 
 
+def open_session(path: Path, device: str = "cpu", threads: int | None = None) -> ort.InferenceSession:
+    """An onnxruntime session for the model at `path`, or ModelError saying why not."""
+    if not path.is_file():
+        raise ModelError(f"{path}: model file not found")
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # the splat warp's If nodes make ORT warn about shapes
+    if threads is not None:
+        options.intra_op_num_threads = threads
+    try:
+        return ort.InferenceSession(str(path), options, providers=available_providers(device))
+    except Exception as e:  # onnxruntime raises its own exception types for bad files
+        raise ModelError(f"{path}: cannot load the model ({e})") from e
+
+
 def read_metadata(session: ort.InferenceSession, path: Path) -> dict[str, Any]:
     raw = session.get_modelmeta().custom_metadata_map.get("semlaps")
     if raw is None:
@@ -98,18 +112,7 @@ class LPNRuntime:
         threads: int | None = None,
     ):
         self.path = Path(model) if model is not None else DEFAULT_MODEL
-        if not self.path.is_file():
-            raise ModelError(f"{self.path}: model file not found")
-        options = ort.SessionOptions()
-        options.log_severity_level = 3  # the splat warp's If nodes make ORT warn about shapes
-        if threads is not None:
-            options.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=available_providers(device))
-        except ort.capi.onnxruntime_pybind11_state.Fail as e:  # type: ignore[attr-defined]
-            raise ModelError(f"{self.path}: cannot load the model ({e})") from e
-        except Exception as e:  # onnxruntime raises its own exception types for bad files
-            raise ModelError(f"{self.path}: cannot load the model ({e})") from e
+        self.session = open_session(self.path, device, threads)
         self.meta = read_metadata(self.session, self.path)
         self.size = (int(self.meta["height"]), int(self.meta["width"]))
         self.slots = int(self.meta["slots"])

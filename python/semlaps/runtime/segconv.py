@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
-from .lpn import ModelError
+from .lpn import ModelError, open_session
 
 ONNX_FORMAT = "semlaps-segconv-onnx"
 INPUT_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
@@ -20,15 +19,7 @@ class SegConvRuntime:
 
     def __init__(self, model: str | Path, threads: int | None = None):
         self.path = Path(model)
-        if not self.path.is_file():
-            raise ModelError(f"{self.path}: model file not found")
-        options = ort.SessionOptions()
-        if threads is not None:
-            options.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types for bad files
-            raise ModelError(f"{self.path}: cannot load the model ({e})") from e
+        self.session = open_session(self.path, threads=threads)
         raw = self.session.get_modelmeta().custom_metadata_map.get("semlaps")
         meta = json.loads(raw) if raw else {}
         if meta.get("format") != ONNX_FORMAT:
