@@ -253,6 +253,14 @@ def test_eval_2d_prints_the_per_class_table(trained, tmp_path, capsys):
     assert header.split() == ["class", "LPN-S", "LPN-M3"]
     assert rows[-3].startswith("mIoU") and len(rows[-3].split()) == 3
     assert any(r.startswith("wall") for r in rows)
+    # The LPN-S column is the mIoU of single-view predictions over every 2nd frame.
+    from semlaps.evaluation import confusion_matrix, scores
+
+    seq, rt, cm = _tiny(3), LPNRuntime(model, views=1), 0
+    for i in range(0, len(seq), 2):
+        f = seq[i]
+        cm = cm + confusion_matrix(f.labels, rt(f).labels)
+    assert float(rows[-3].split()[1]) == pytest.approx(100 * scores(cm).miou, abs=0.051)
 
 
 def test_the_runtime_does_not_import_torch():
