@@ -17,6 +17,7 @@ __all__ = [
     "supervoxel_mesh",
     "supervoxel_voxels",
     "label_components",
+    "nearest_points",
     "qpos_mesh",
     "qpos_voxels",
     "segment_table_mesh",
@@ -121,6 +122,7 @@ class IncrementalQpos:
         centers: NDArray[np.float32],
         normals: NDArray[np.float32],
     ) -> dict[str, NDArray[np.uint32]]: ...
+    def table(self, map: VoxelMap, k: int = 64) -> dict[str, NDArray[Any]]: ...
     def assignments(self) -> tuple[NDArray[np.int64], NDArray[np.uint32]]: ...
 
 def write_mesh_ply(
@@ -175,6 +177,9 @@ def supervoxel_voxels(
     segments: int,
     connectivity: int = 26,
 ) -> NDArray[np.uint32]: ...
+def nearest_points(
+    reference: NDArray[np.float32], queries: NDArray[np.float32], radius: float
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]: ...
 def segmentation_metrics(
     segments: NDArray[np.uint32], truth: NDArray[np.uint32], classes: NDArray[np.uint32]
 ) -> dict[str, float]: ...

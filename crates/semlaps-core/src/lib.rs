@@ -6,7 +6,8 @@
 //! - [`synthetic`]: procedural indoor RGB-D scenes with exact ground truth;
 //! - [`map`]: the dense semantic voxel map (TSDF, label fusion, surface, meshes, persistence);
 //! - [`mesh`]: labelled triangle meshes;
-//! - [`io`]: file formats (binary PLY meshes).
+//! - [`io`]: file formats (binary PLY meshes);
+//! - [`spatial`]: nearest-neighbour queries between point sets.
 
 pub mod camera;
 pub mod error;
@@ -14,6 +15,7 @@ pub mod io;
 pub mod map;
 pub mod mesh;
 pub mod segment;
+pub mod spatial;
 pub mod synthetic;
 
 pub use error::{Error, Result};

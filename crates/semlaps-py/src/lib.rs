@@ -57,6 +57,35 @@ pub(crate) fn intrinsics(k: &PyReadonlyArray2<'_, f64>, width: usize, height: us
     Intrinsics::new(v[[0, 0]], v[[1, 1]], v[[0, 2]], v[[1, 2]], width, height).map_err(to_py_err)
 }
 
+/// (N, 3) float32 points, checked for shape.
+pub(crate) fn points3(a: &PyReadonlyArray2<'_, f32>, what: &str) -> PyResult<Vec<[f32; 3]>> {
+    let p = a.as_array();
+    if p.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!("{what} must have shape (N, 3), got {:?}", p.shape())));
+    }
+    Ok(p.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+}
+
+type Nearest<'py> = (Bound<'py, numpy::PyArray1<i64>>, Bound<'py, numpy::PyArray1<f32>>);
+
+/// For each query point (M, 3), the nearest reference point (N, 3) within `radius`
+/// metres: `(index, distance)`, int64 (-1 where none is in range) and float32 (inf).
+#[pyfunction]
+#[pyo3(signature = (reference, queries, radius))]
+fn nearest_points<'py>(
+    py: Python<'py>,
+    reference: PyReadonlyArray2<'py, f32>,
+    queries: PyReadonlyArray2<'py, f32>,
+    radius: f32,
+) -> PyResult<Nearest<'py>> {
+    let r = points3(&reference, "reference")?;
+    let q = points3(&queries, "queries")?;
+    let nn = run(py, || semlaps_core::spatial::nearest_within(&r, &q, radius))?;
+    let index = nn.iter().map(|&(i, _)| i.map_or(-1, i64::from)).collect();
+    let distance = nn.iter().map(|&(_, d)| d).collect();
+    Ok((Array1::from_vec(index).into_pyarray(py), Array1::from_vec(distance).into_pyarray(py)))
+}
+
 /// A procedural furnished room with exact ground truth, fully determined by its seed.
 #[pyclass(frozen, module = "semlaps._core")]
 struct SyntheticScene {
@@ -259,5 +288,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::segment_table_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segment_table_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
+    m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     Ok(())
 }

@@ -45,7 +45,7 @@ fn mesh_dict<'py>(py: Python<'py>, mesh: TriMesh) -> PyResult<Bound<'py, PyDict>
 /// (8x8x8-voxel blocks allocated on demand). Every change bumps `revision`.
 #[pyclass(module = "semlaps._core")]
 pub struct VoxelMap {
-    map: CoreVoxelMap,
+    pub(crate) map: CoreVoxelMap,
 }
 
 #[pymethods]
@@ -247,11 +247,7 @@ impl VoxelMap {
         points: PyReadonlyArray2<'py, f32>,
         radius: f32,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let p = points.as_array();
-        if p.shape()[1] != 3 {
-            return Err(PyValueError::new_err(format!("points must have shape (N, 3), got {:?}", p.shape())));
-        }
-        let pts: Vec<[f32; 3]> = p.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let pts = crate::points3(&points, "points")?;
         let n = pts.len();
         let c = self.map.config().num_classes;
         let map = &self.map;

@@ -357,6 +357,24 @@ impl IncrementalQpos {
         Ok(d)
     }
 
+    /// The segment table of the live map `map` (the one this QPOS follows): `ids` (S,)
+    /// uint32 ascending, then the rows of `segment_table_voxels` in that order (`knn`
+    /// holds row indices; `adjacency` is empty). Fewer than `k` segments: ValueError.
+    #[pyo3(signature = (map, k=64))]
+    fn table<'py>(
+        &self,
+        py: Python<'py>,
+        map: PyRef<'py, crate::map::VoxelMap>,
+        k: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let inner = &self.inner;
+        let vmap = &map.map;
+        let (ids, t) = run(py, || inner.table(vmap, k))?;
+        let d = table_dict(py, t)?;
+        d.set_item("ids", Array1::from_vec(ids).into_pyarray(py))?;
+        Ok(d)
+    }
+
     /// (voxels (N, 3) int64 sorted, segments (N,) uint32): the current assignment.
     fn assignments<'py>(&self, py: Python<'py>) -> PyResult<Assignments<'py>> {
         let a = self.inner.assignments();

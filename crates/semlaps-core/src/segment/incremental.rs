@@ -54,8 +54,8 @@ pub struct IncrementalQpos {
     gate: f64,
     elements: FxHashMap<Voxel, Element>,
     by_block: FxHashMap<BlockKey, FxHashSet<Voxel>>,
-    segments: FxHashMap<u32, SegmentStats>,
-    members: FxHashMap<u32, FxHashSet<Voxel>>,
+    pub(super) segments: FxHashMap<u32, SegmentStats>,
+    pub(super) members: FxHashMap<u32, FxHashSet<Voxel>>,
     next_id: u32,
 }
 

@@ -7,11 +7,14 @@
 //!   in edge-weight order, then a Mahalanobis + normal boundary clean-up;
 //! - [`felzenszwalb`]: the Felzenszwalb-Huttenlocher baseline on the same graph;
 //! - [`supervoxel`]: the supervoxel baseline of Lin et al. 2018 on the same graph;
-//! - [`metrics`]: under- and over-segmentation errors against ground truth.
+//! - [`metrics`]: under- and over-segmentation errors against ground truth;
+//! - [`table`]: per-segment statistics and neighbours, the segment network's input
+//!   (`IncrementalQpos::table` builds it for a live map).
 
 pub mod felzenszwalb;
 pub mod graph;
 pub mod incremental;
+mod live;
 pub mod metrics;
 pub mod qpos;
 pub mod stats;

@@ -2,6 +2,7 @@
 //! segments by centroid (self first) and which segments touch in the element graph.
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
 use super::stats::SegmentStats;
@@ -79,17 +80,7 @@ pub fn build(
         t.colors.push(colour_sum[l].map(|c| c / count));
         t.probs.extend(prob_sum[l * classes..(l + 1) * classes].iter().map(|p| p / count));
     }
-    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&t.centroids);
-    let kk = std::num::NonZero::new(k).expect("k > 0");
-    for (l, c) in t.centroids.iter().enumerate() {
-        t.knn.push(l as u32);
-        let others = tree.nearest_n::<SquaredEuclidean>(c, kk);
-        t.knn.extend(others.iter().map(|nn| nn.item as u32).filter(|&j| j != l as u32).take(k - 1));
-        // Coincident centroids may crowd the segment itself out of the k results.
-        while t.knn.len() < (l + 1) * k {
-            t.knn.push(l as u32);
-        }
-    }
+    t.knn = nearest_segments(&t.centroids, k);
     let mut adjacent: FxHashSet<(u32, u32)> = FxHashSet::default();
     for &(i, j, _) in &graph.edges {
         let (a, b) = (labels[i as usize], labels[j as usize]);
@@ -100,6 +91,25 @@ pub fn build(
     t.adjacency = adjacent.into_iter().collect();
     t.adjacency.sort_unstable();
     Ok(t)
+}
+
+/// The `k` nearest centroids of each centroid (itself first), flattened: (S, k).
+pub fn nearest_segments(centroids: &[[f64; 3]], k: usize) -> Vec<u32> {
+    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(centroids);
+    let kk = std::num::NonZero::new(k).expect("k > 0");
+    centroids
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(l, c)| {
+            let mut row = Vec::with_capacity(k);
+            row.push(l as u32);
+            let others = tree.nearest_n::<SquaredEuclidean>(c, kk);
+            row.extend(others.iter().map(|nn| nn.item as u32).filter(|&j| j != l as u32).take(k - 1));
+            // Coincident centroids may crowd the segment itself out of the k results.
+            row.resize(k, l as u32);
+            row
+        })
+        .collect()
 }
 
 #[cfg(test)]
