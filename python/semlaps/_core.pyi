@@ -8,6 +8,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "IncrementalQpos",
+    "McapRgbd",
     "SyntheticScene",
     "VoxelMap",
     "__version__",
@@ -124,6 +125,34 @@ class IncrementalQpos:
     ) -> dict[str, NDArray[np.uint32]]: ...
     def table(self, map: VoxelMap, k: int = 64) -> dict[str, NDArray[Any]]: ...
     def assignments(self) -> tuple[NDArray[np.int64], NDArray[np.uint32]]: ...
+
+@final
+class McapRgbd:
+    """An MCAP log (ROS 2) read as an RGB-D sequence."""
+
+    def __new__(
+        cls,
+        path: str | PathLike[str],
+        color_topic: str | None = None,
+        depth_topic: str | None = None,
+        info_topic: str | None = None,
+        pose_topic: str | None = None,
+        world_frame: str | None = None,
+        camera_frame: str | None = None,
+        tolerance: float = 0.02,
+    ) -> McapRgbd: ...
+    def __len__(self) -> int: ...
+    @property
+    def color_topic(self) -> str: ...
+    @property
+    def depth_topic(self) -> str: ...
+    @property
+    def warnings(self) -> list[str]: ...
+    @property
+    def stamps(self) -> list[int]: ...
+    @property
+    def intrinsics(self) -> NDArray[np.float64]: ...
+    def frame(self, i: int) -> dict[str, Any]: ...
 
 def write_mesh_ply(
     path: str | PathLike[str],

@@ -16,6 +16,7 @@ use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Sce
 use semlaps_core::Error;
 
 mod map;
+mod mcap;
 mod segment;
 
 pub(crate) fn to_py_err(e: Error) -> PyErr {
@@ -289,5 +290,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::segment_table_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
+    m.add_class::<mcap::McapRgbd>()?;
     Ok(())
 }

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from .base import Dataset, DatasetError, Frame, iterate
 from .folder import FolderDataset
+from .mcap import McapDataset
 from .scannet import ScanNetDataset
 from .tum import TUMDataset
 
@@ -15,6 +16,7 @@ LAYOUTS = {
     "tum": (TUMDataset, "rgb.txt + depth.txt + groundtruth.txt (TUM RGB-D)"),
     "scannet": (ScanNetDataset, "color/ depth/ pose/ intrinsic/ (ScanNet export)"),
     "folder": (FolderDataset, "images/ depth/ poses.txt K.txt"),
+    "mcap": (McapDataset, "a .mcap log, or a rosbag2 folder with one (ROS 2 images, camera info, /tf)"),
     "synthetic": (None, "'synthetic:seed=N,frames=N,...' (generated, no files)"),
 }
 
@@ -55,6 +57,7 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "FolderDataset",
+    "McapDataset",
     "Frame",
     "LAYOUTS",
     "ScanNetDataset",

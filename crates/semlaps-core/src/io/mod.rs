@@ -1,3 +1,4 @@
 //! File formats.
 
+pub mod mcap;
 pub mod ply;

@@ -1,0 +1,175 @@
+"""Writing ROS 2 MCAP logs for the tests, with the `mcap` and `mcap-ros2-support` writers:
+a synthetic sequence as colour and depth images, camera info, and /tf with a moving base
+and a static camera mount. The message definitions are the standard ROS 2 ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from helpers import rotation_to_quaternion
+
+SEP = "=" * 80
+TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
+HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
+
+
+def _msgdef(body: str, *deps: str) -> str:
+    return "\n".join([body, *(f"{SEP}\n{d}" for d in deps)])
+
+
+IMAGE = _msgdef(
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
+    "uint8[] data",
+    HEADER,
+    TIME,
+)
+CAMERA_INFO = _msgdef(
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n"
+    "float64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
+    HEADER,
+    TIME,
+    "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
+)
+VECTOR3 = "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z"
+QUATERNION = "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1"
+TF_MESSAGE = _msgdef(
+    "geometry_msgs/TransformStamped[] transforms",
+    "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\n"
+    "geometry_msgs/Transform transform",
+    HEADER,
+    TIME,
+    "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
+    VECTOR3,
+    QUATERNION,
+)
+POSE_STAMPED = _msgdef(
+    "std_msgs/Header header\ngeometry_msgs/Pose pose",
+    HEADER,
+    TIME,
+    "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+    "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z",
+    QUATERNION,
+)
+
+T0 = 1_700_000_000_000_000_000  # ns
+
+
+def _stamp(ns: int) -> dict:
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def _transform(m: np.ndarray) -> dict:
+    qx, qy, qz, qw = rotation_to_quaternion(m[:3, :3])
+    t = m[:3, 3]
+    return {"translation": {"x": t[0], "y": t[1], "z": t[2]}, "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}}
+
+
+# The camera's mount on the robot base: 0.3 m ahead, 1.2 m up, looking along the base's x.
+MOUNT = np.array([[0.0, 0.0, 1.0, 0.3], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.2], [0.0, 0.0, 0.0, 1.0]])
+
+
+def write_ros2_log(
+    path: Path,
+    sequence,
+    color_encoding: str = "rgb8",
+    depth_encoding: str = "16UC1",
+    color_offset_ns: int = 3_000_000,
+    row_padding: int = 0,
+    pose_topic: bool = False,
+    compression: str = "zstd",
+    chunk_size: int = 1 << 20,
+) -> list[int]:
+    """Writes `sequence` (its frames, 30 Hz) to `path`; returns the depth stamps (ns).
+    Poses go on /tf (world -> base_link, moving) and /tf_static (base_link -> camera
+    mount), or, with `pose_topic`, on /camera/pose as PoseStamped."""
+    from mcap.writer import CompressionType
+    from mcap_ros2.writer import Writer
+
+    kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    stamps = []
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=kinds[compression])
+        image = w.register_msgdef("sensor_msgs/msg/Image", IMAGE)
+        info = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
+        tf = w.register_msgdef("tf2_msgs/msg/TFMessage", TF_MESSAGE)
+        pose_schema = w.register_msgdef("geometry_msgs/msg/PoseStamped", POSE_STAMPED) if pose_topic else None
+        cam = "camera_color_optical_frame"
+        if not pose_topic:
+            mount = {"header": {"stamp": _stamp(T0), "frame_id": "base_link"}, "child_frame_id": cam,
+                     "transform": _transform(MOUNT)}  # fmt: skip
+            w.write_message("/tf_static", tf, {"transforms": [mount]}, log_time=T0, publish_time=T0)
+        for i in range(len(sequence)):
+            fr = sequence[i]
+            ns = T0 + round(i * 1e9 / 30)
+            stamps.append(ns)
+            h, wd = fr.depth.shape
+            k = fr.intrinsics
+            w.write_message("/camera/color/camera_info", info, {
+                "header": {"stamp": _stamp(ns), "frame_id": cam}, "height": h, "width": wd,
+                "distortion_model": "plumb_bob", "d": [0.0] * 5, "k": k.ravel().tolist(),
+                "r": np.eye(3).ravel().tolist(), "p": np.hstack([k, np.zeros((3, 1))]).ravel().tolist(),
+                "binning_x": 0, "binning_y": 0,
+                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+            }, log_time=ns, publish_time=ns)  # fmt: skip
+            if pose_topic:
+                t = _transform(fr.pose)
+                w.write_message("/camera/pose", pose_schema, {"header": {"stamp": _stamp(ns), "frame_id": "map"},
+                                "pose": {"position": t["translation"], "orientation": t["rotation"]}},
+                                log_time=ns, publish_time=ns)  # fmt: skip
+            else:
+                base = fr.pose @ np.linalg.inv(MOUNT)
+                moving = {"header": {"stamp": _stamp(ns), "frame_id": "world"}, "child_frame_id": "base_link",
+                          "transform": _transform(base)}  # fmt: skip
+                w.write_message("/tf", tf, {"transforms": [moving]}, log_time=ns, publish_time=ns)
+            depth = _depth_bytes(fr.depth, depth_encoding)
+            bpp = 2 if depth_encoding == "16UC1" else 4
+            w.write_message("/camera/depth/image_rect_raw", image, {
+                "header": {"stamp": _stamp(ns), "frame_id": cam}, "height": h, "width": wd,
+                "encoding": depth_encoding, "is_bigendian": 0, "step": wd * bpp, "data": depth,
+            }, log_time=ns, publish_time=ns)  # fmt: skip
+            colour, step = _color_bytes(fr.color, color_encoding, row_padding)
+            cns = ns + color_offset_ns
+            w.write_message("/camera/color/image_raw", image, {
+                "header": {"stamp": _stamp(cns), "frame_id": cam}, "height": h, "width": wd,
+                "encoding": color_encoding, "is_bigendian": 0, "step": step, "data": colour,
+            }, log_time=cns, publish_time=cns)  # fmt: skip
+        w.finish()
+    return stamps
+
+
+def _depth_bytes(depth: np.ndarray, encoding: str) -> bytes:
+    if encoding == "16UC1":
+        return np.round(depth * 1000.0).astype("<u2").tobytes()
+    return np.where(depth > 0, depth, np.nan).astype("<f4").tobytes()
+
+
+def _color_bytes(rgb: np.ndarray, encoding: str, padding: int) -> tuple[bytes, int]:
+    if encoding == "bgr8":
+        px = rgb[..., ::-1]
+    elif encoding == "rgba8":
+        px = np.concatenate([rgb, np.full(rgb.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    else:
+        px = rgb
+    h, w = px.shape[:2]
+    rows = px.reshape(h, -1)
+    rows = np.hstack([rows, np.zeros((h, padding), np.uint8)])
+    return rows.tobytes(), rows.shape[1]
+
+
+def write_raw_messages(path: Path, messages: list[tuple[str, str, bytes]]) -> None:
+    """A log of (topic, ROS 2 type, CDR payload) messages, payloads written as given."""
+    from mcap.writer import Writer
+
+    definitions = {"sensor_msgs/msg/Image": IMAGE, "sensor_msgs/msg/CameraInfo": CAMERA_INFO}
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        channels = {}
+        for i, (topic, kind, payload) in enumerate(messages):
+            if topic not in channels:
+                schema = w.register_schema(kind, "ros2msg", definitions[kind].encode())
+                channels[topic] = w.register_channel(topic, "cdr", schema)
+            w.add_message(channels[topic], log_time=T0 + i, data=payload, publish_time=T0 + i)
+        w.finish()
