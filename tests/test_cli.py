@@ -51,10 +51,10 @@ def test_demo_maps_the_scene_with_oracle_labels(tmp_path):
     out = tmp_path / "demo"
     r = semlaps("demo", "--frames", "20", "--oracle-labels", "--key-every", "1", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    m = re.search(r"oracle labels 3D mIoU ([0-9.]+)", r.stdout)
-    assert m and float(m.group(1)) > 90.0, r.stdout  # 96.6 measured over 60 frames
+    m = re.search(r"Bayesian fusion: +mIoU ([0-9.]+)", r.stdout)
+    assert "(oracle labels)" in r.stdout and m and float(m.group(1)) > 90.0, r.stdout  # 96.6 over 60 frames
     assert (out / "meta.json").is_file()
-    for name in ("mesh.ply", "mesh_rgb.ply", "map.semlaps", "timing.csv", "segments.npz"):
+    for name in ("mesh.ply", "mesh_rgb.ply", "mesh.png", "map.semlaps", "timing.csv", "segments.npz"):
         assert (out / "runs" / "latest" / name).is_file(), name
     vmap = _core.VoxelMap.load(out / "runs" / "latest" / "map.semlaps")
     assert vmap.frame_count == 20
@@ -62,12 +62,16 @@ def test_demo_maps_the_scene_with_oracle_labels(tmp_path):
 
 def test_demo_maps_the_scene_with_the_shipped_lpn(tmp_path):
     out = tmp_path / "demo"
-    r = semlaps("demo", "--frames", "20", "--out", str(out))
+    r = semlaps("demo", "--out", str(out))  # the default 60 frames
     assert r.returncode == 0, r.stderr
-    m = re.search(r"lpn-small-rgbd, 3 views 3D mIoU ([0-9.]+)", r.stdout)
-    # Measured: 73.6 over 20 frames (63.4 over the default 60); the oracle labels give 96.8.
-    assert m and float(m.group(1)) > 55.0, r.stdout
-    assert "qpos" in r.stdout and "Hz median" in r.stdout
+    assert "(lpn-small-rgbd, 3 views)" in r.stdout, r.stdout
+    fused = float(re.search(r"Bayesian fusion: +mIoU ([0-9.]+)", r.stdout).group(1))
+    refined = float(re.search(r"\+ SegConvNet: +mIoU ([0-9.]+)", r.stdout).group(1))
+    # Measured: 63.4 fused, 70.6 refined (over only 20 frames, 7 % of the room, SegConvNet
+    # loses: 73.6 -> 68.7; it was trained on maps of 60 frames and more).
+    assert fused > 55.0 and refined > fused + 3.0, r.stdout
+    for stage in ("qpos", "segconv", "Hz median"):
+        assert stage in r.stdout
 
 
 def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):

@@ -107,13 +107,18 @@ def test_corrupted_and_wrong_logs_give_clear_errors(log, tmp_path):
 def test_run_on_a_log_makes_the_same_map_as_the_sequence(log, tmp_path):
     from semlaps import _core
 
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "semlaps.cli", "run", *args], capture_output=True, text=True)
+
     maps = []
-    for data in (str(log), "synthetic:seed=2,frames=12,width=96,height=72,sensor=kinect"):
+    spec = "synthetic:seed=2,frames=12,width=96,height=72,sensor=kinect"
+    for data, extra in ((str(log), ["--color-topic", "/camera/color/image_raw"]), (spec, [])):
         out = tmp_path / str(len(maps))
-        r = subprocess.run([sys.executable, "-m", "semlaps.cli", "run", data, "--key-every", "3", "--out", str(out)],
-                           capture_output=True, text=True)  # fmt: skip
+        r = run(data, "--key-every", "3", "--out", str(out), *extra)
         assert r.returncode == 0, r.stderr
         maps.append(_core.VoxelMap.load(out / "latest" / "map.semlaps").surface())
+    r = run(spec, "--pose-topic", "/odom", "--out", str(tmp_path))
+    assert r.returncode == 1 and "--pose-topic applies to MCAP logs only" in r.stderr
     for name in ("voxels", "labels", "colors"):
         np.testing.assert_array_equal(maps[0][name], maps[1][name])
     np.testing.assert_allclose(maps[0]["probs"], maps[1]["probs"], atol=1e-6)

@@ -99,3 +99,40 @@ def test_an_interrupted_run_leaves_readable_outputs(tmp_path):
     assert not summary["complete"] and 0 < summary["frames"] < 3000
     vmap = _core.VoxelMap.load(out / "latest" / "map.semlaps")
     assert vmap.frame_count == summary["frames"]  # the frame in progress was finished
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs")
+    r = semlaps(
+        "run", SPEC.format(frames=30), "--oracle-labels", "--key-every", "3", "--save-labels", "--out", str(out)
+    )
+    assert r.returncode == 0, r.stderr
+    return out / "latest"
+
+
+def test_render_draws_the_floor_in_its_class_colour(small_run, tmp_path):
+    from PIL import Image
+
+    from semlaps.classes import CLASS_NAMES, colorize
+
+    pic = tmp_path / "mesh.png"
+    r = semlaps("render", str(small_run), "--out", str(pic), "--width", "400")
+    assert r.returncode == 0, r.stderr
+    image = np.asarray(Image.open(pic).convert("RGB"))
+    assert image.shape[1] == 400 + 170  # the picture (margin included), the legend
+    drawn = image[:, :400][(image[:, :400] != 255).any(axis=2)]
+    # Seen from 55 degrees above, an upward normal is shaded by 0.35 + 0.65 sin 55.
+    floor = colorize(np.array([CLASS_NAMES.index("floor")]))[0] * (0.35 + 0.65 * np.sin(np.radians(55)))
+    share = (np.abs(drawn.astype(float) - floor).max(axis=1) <= 6).mean()
+    assert share > 0.1, share
+    assert semlaps("render", str(tmp_path / "none"), "--out", str(pic)).returncode == 1
+
+
+def test_view_logs_the_run_to_an_rrd_file(small_run, tmp_path):
+    pytest.importorskip("rerun", reason="semlaps view needs the viz extra (rerun-sdk)")
+    rrd = tmp_path / "run.rrd"
+    r = semlaps("view", str(small_run), "--data", SPEC.format(frames=30), "--every", "10", "--save", str(rrd))
+    assert r.returncode == 0, r.stderr
+    assert "10 label images" in r.stdout and "3 frames" in r.stdout, r.stdout
+    assert rrd.stat().st_size > 100_000

@@ -75,6 +75,7 @@ def test_a_few_steps_learn_labels_from_geometry():
     centres, normals, cov, nb = _random_segments(200, 16, seed=5)
     vertical = normals[:, 2].abs() < 0.7
     labels = torch.where(vertical, torch.tensor(1), torch.tensor(2))
+    torch.manual_seed(0)
     features = torch.cat([torch.full((200, 21), 1 / 21), torch.rand(200, 3), centres, normals], dim=1).float()
     net = SegConvNet()
     opt = torch.optim.Adam(net.parameters(), lr=5e-3)
@@ -155,3 +156,86 @@ def test_onnx_export_matches_torch_for_any_number_of_segments(tmp_path):
     x["neighbours"] = x["neighbours"][:, :8]
     with pytest.raises(ValueError, match="K = 16"):
         rt(x)
+
+
+def _inputs(n: int, k: int, seed: int):
+    import numpy as np
+
+    c, nrm, cov, nb = _random_segments(n, k, seed=seed)
+    return {
+        "features": np.random.default_rng(seed).random((n, 30), dtype=np.float32),
+        "centres": c.float().numpy(),
+        "normals": nrm.float().numpy(),
+        "covariances": cov.float().numpy(),
+        "neighbours": nb.numpy(),
+    }
+
+
+def _knn(centres, k):
+    import numpy as np
+
+    d = ((centres[:, None] - centres[None]) ** 2).sum(-1)
+    return np.argsort(d, axis=1, kind="stable")[:, :k]
+
+
+def test_incremental_inference_equals_a_full_run_and_recomputes_only_what_changed(tmp_path):
+    import numpy as np
+
+    from semlaps.models.segconv import export_onnx
+    from semlaps.runtime.segconv import IncrementalSegConv, SegConvRuntime
+
+    torch.manual_seed(0)
+    export_onnx(SegConvNet().eval(), tmp_path / "m.onnx", k=8)
+    rt = SegConvRuntime(tmp_path / "m.onnx")
+    x = _inputs(400, 8, seed=1)
+    x["centres"] *= 5  # a sparser scene: neighbourhoods stay local
+    x["neighbours"] = _knn(x["centres"], 8)
+    ids = np.arange(400) * 7 + 3
+    inc = IncrementalSegConv(rt)
+    np.testing.assert_allclose(inc.update(ids, x), rt(x), atol=1e-6)
+    assert inc.last.recomputed == 400
+
+    # New input features of 3 segments: only their 3-hop neighbourhood is re-run.
+    x["features"][[5, 100, 250]] += 0.2
+    np.testing.assert_allclose(inc.update(ids, x), rt(x), atol=1e-6)
+    assert inc.last.changed == 3 and 3 < inc.last.recomputed < 200
+
+    # A segment moves (new geometry, new neighbour lists), one disappears, one appears,
+    # and the rows come in another order.
+    x["centres"][10] += 0.5
+    keep = np.r_[0:20, 21:400]
+    new = _inputs(1, 8, seed=9)
+    y = {k: np.concatenate([x[k][keep], new[k]]) for k in ("features", "centres", "normals", "covariances")}
+    new_ids = np.r_[ids[keep], 99_999]
+    order = np.random.default_rng(2).permutation(len(new_ids))
+    y = {k: v[order] for k, v in y.items()}
+    y["neighbours"] = _knn(y["centres"], 8)
+    np.testing.assert_allclose(inc.update(new_ids[order], y), rt(y), atol=1e-6)
+
+    # Nothing changed: nothing re-run, same answer.
+    before = inc.update(new_ids[order], y)
+    assert inc.last.recomputed == 0
+    np.testing.assert_allclose(before, rt(y), atol=1e-6)
+
+    with pytest.raises(ValueError, match="distinct id"):
+        inc.update(np.zeros(len(new_ids), np.int64), y)
+
+
+def test_rotation_augmentation_moves_everything_alike_and_keeps_phi():
+    import numpy as np
+
+    from semlaps.train.segconv import XYZ, rotate_scene
+
+    x = _inputs(60, 6, seed=4)
+    x["features"][:, XYZ] = x["centres"]
+    x["labels"] = np.zeros(60, np.int64)
+    shift = np.array([1.0, -0.5, 0.0], np.float32)
+    y = rotate_scene(x, 0.7, shift)
+    np.testing.assert_allclose(y["features"][:, XYZ], y["centres"], atol=1e-5)
+    np.testing.assert_allclose(y["centres"][:, 2], x["centres"][:, 2] + shift[2], atol=1e-5)  # z stays up
+    np.testing.assert_allclose(np.linalg.norm(y["normals"], axis=1), 1.0, atol=1e-5)
+    phi = [
+        pair_features(*(torch.from_numpy(s[k]) for k in ("centres", "normals", "covariances", "neighbours")))
+        for s in (x, y)
+    ]
+    torch.testing.assert_close(phi[0], phi[1], atol=1e-4, rtol=1e-4)

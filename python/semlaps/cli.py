@@ -7,11 +7,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from .cli_common import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
 from .cli_run import add_parsers as add_run_parsers
+from .cli_segconv import add_parsers as add_segconv_parsers
 from .mapping import evaluate_on_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
 
@@ -87,14 +89,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
         folder, summary = run(seq, mapper, out / "runs", progress=bar.update)
     gt = seq.scene.gt_mesh()
     seen = seq.visible_vertices(gt["vertices"], every=5)
-    result, coverage = evaluate_on_mesh(mapper.map, gt["vertices"], gt["labels"], mask=seen)
+    fused, coverage = evaluate_on_mesh(mapper.map, gt["vertices"], gt["labels"], mask=seen)
     print(f"map: {summary['blocks']} blocks, {summary['triangles']} triangles, {summary['segments']} segments")
     print(timing_table(summary["timing"]))
-    print(
-        f"{source} 3D mIoU {100 * result.miou:.1f} (mAcc {100 * result.macc:.1f}) on the {100 * coverage:.0f} % "
-        "of the ground-truth mesh the walk saw"
-    )
+    print(f"3D scores ({source}) on the {100 * coverage:.0f} % of the ground-truth mesh the walk saw:")
+    print(f"  Bayesian fusion:    mIoU {100 * fused.miou:.1f}  mAcc {100 * fused.macc:.1f}")
+    r = mapper.refined
+    if r is not None:
+        refined, _ = evaluate_on_mesh(
+            mapper.map, gt["vertices"], gt["labels"], mask=seen, refined=(r.centers, r.voxel_labels)
+        )
+        print(f"  + SegConvNet:       mIoU {100 * refined.miou:.1f}  mAcc {100 * refined.macc:.1f}")
+    from .classes import colorize
+    from .render import legend, render
+
+    mesh = mapper.mesh()
+    labels = mesh["labels"].astype(np.int64)
+    legend(render(mesh["vertices"], mesh["faces"], colorize(labels)), labels).save(folder / "mesh.png")
     print("Look at:")
+    print(f"  picture of the map: {folder / 'mesh.png'}  (semlaps render draws others)")
     print(f"  labelled map mesh:  {folder / 'mesh.ply'}  (class colours; mesh_rgb.ply beside it in colour)")
     print(f"  ground-truth mesh:  {out / seq.gt_mesh_name()}")
     print(f"  frames:             {out}/color, depth, pose, label-nyu40 (ScanNet layout)")
@@ -184,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_oseg)
     add_run_parsers(sub)
     add_lpn_parsers(sub)
+    add_segconv_parsers(sub)
     return parser
 
 

@@ -15,7 +15,8 @@ from .datasets import LAYOUTS, DatasetError, open_dataset
 from .pipeline import STAGES, MapperConfig
 
 
-def _config(args: argparse.Namespace) -> MapperConfig:
+def config_from_args(args: argparse.Namespace) -> MapperConfig:
+    """The MapperConfig from --config, --set and the shortcut options."""
     try:
         cfg = MapperConfig.load(args.config) if args.config else MapperConfig()
         overrides = {}
@@ -47,9 +48,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .pipeline import Mapper, run
     from .runtime import ModelError
 
-    cfg = _config(args)
+    cfg = config_from_args(args)
     try:
-        dataset = open_dataset(args.data, args.dataloader)
+        dataset = open_run_dataset(args)
         mapper = Mapper(cfg)
     except (DatasetError, ModelError, ValueError) as e:
         raise CliError(str(e)) from e
@@ -71,6 +72,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(timing_table(summary["timing"]))
     print(f"outputs in {folder} (also {out / 'latest'}): mesh.ply, mesh_rgb.ply, map.semlaps, timing.csv")
     return 0
+
+
+MCAP_OPTIONS = ("color_topic", "depth_topic", "info_topic", "pose_topic", "world_frame", "camera_frame")
+
+
+def open_run_dataset(args: argparse.Namespace):
+    """The dataset of `semlaps run`; the MCAP topic and frame options go to the MCAP reader."""
+    chosen = {k: getattr(args, k) for k in MCAP_OPTIONS if getattr(args, k, None)}
+    if not chosen:
+        return open_dataset(args.data, args.dataloader)
+    from .datasets import McapDataset, detect_layout
+
+    if (args.dataloader or detect_layout(args.data)) != "mcap":
+        raise DatasetError(f"--{next(iter(chosen)).replace('_', '-')} applies to MCAP logs only")
+    return McapDataset(args.data, **chosen)
 
 
 def timing_table(timing: dict[str, dict[str, float]]) -> str:
@@ -107,9 +123,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.observed_only:
         t = vmap.transfer_labels(np.ascontiguousarray(mesh["vertices"], np.float32), radius=args.radius)
         mask = t["labels"] > 0
-    result, coverage = evaluate_on_mesh(vmap, mesh["vertices"], mesh["labels"], radius=args.radius, mask=mask)
+    refined = None if args.fused else refined_labels(run_dir)
+    result, coverage = evaluate_on_mesh(
+        vmap, mesh["vertices"], mesh["labels"], radius=args.radius, mask=mask, refined=refined
+    )
     if args.json:
-        print(json.dumps({"miou": result.miou, "macc": result.macc, "coverage": coverage, **_per_class(result)}))
+        labels = "segconv" if refined is not None else "fusion"
+        report = {"miou": result.miou, "macc": result.macc, "coverage": coverage, "labels": labels}
+        print(json.dumps({**report, **_per_class(result)}))
         return 0
     print(f"{'class':15s} {'IoU':>6s} {'Acc':>6s}")
     for c in range(1, len(CLASS_NAMES)):
@@ -117,16 +138,96 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"{CLASS_NAMES[c]:15s} {100 * result.iou[c]:6.1f} {100 * result.accuracy[c]:6.1f}")
     scope = "the vertices the map labelled" if args.observed_only else "all vertices"
     share = f"{100 * coverage:.0f} % of the mesh"
-    print(f"mIoU {100 * result.miou:.1f}  mAcc {100 * result.macc:.1f}  over {scope} ({share})")
+    labels = "SegConvNet" if refined is not None else "Bayesian fusion"
+    print(f"mIoU {100 * result.miou:.1f}  mAcc {100 * result.macc:.1f}  over {scope} ({share}), {labels} labels")
     return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from PIL import Image
+
+    from .classes import colorize
+    from .render import legend, render
+    from .segmentation import MeshError, read_mesh
+
+    run_dir = Path(args.run)
+    path = run_dir / ("mesh_rgb.ply" if args.rgb else "mesh.ply") if run_dir.is_dir() else run_dir
+    try:
+        mesh = read_mesh(path)
+    except MeshError as e:
+        raise CliError(f"{e} (give a run folder or a .ply mesh)") from e
+    labels = mesh.get("labels")
+    if args.rgb or labels is None:
+        from plyfile import PlyData
+
+        v = PlyData.read(str(path))["vertex"]
+        colors = np.stack([v["red"], v["green"], v["blue"]], axis=1)
+    else:
+        colors = colorize(labels.astype(np.int64))
+    try:
+        clip = None if args.clip_height <= 0 else args.clip_height
+        image = render(mesh["vertices"], mesh["faces"], colors, args.width, args.azimuth, args.elevation, clip, args.up)
+    except ValueError as e:
+        raise CliError(f"{path}: {e}") from e
+    picture = legend(image, labels.astype(np.int64)) if labels is not None and not args.rgb else None
+    out = Path(args.out)
+    try:
+        (picture if picture is not None else Image.fromarray(image)).save(out)
+    except (OSError, ValueError) as e:
+        raise CliError(f"cannot write {out}: {e}") from e
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    try:
+        import rerun  # noqa: F401
+    except ImportError as e:
+        raise CliError("semlaps view needs rerun: install the viz extra, pip install 'semlaps[viz]'") from e
+    from .viewer import log_run
+
+    run_dir = Path(args.run)
+    if not (run_dir / "mesh.ply").is_file():
+        raise CliError(f"{run_dir}: not a run folder (no mesh.ply)")
+    try:
+        dataset = open_dataset(args.data, args.dataloader) if args.data else None
+        logged = log_run(run_dir, dataset, args.every, Path(args.save) if args.save else None)
+    except (DatasetError, ValueError, OSError) as e:
+        raise CliError(str(e)) from e
+    where = args.save or "the viewer"
+    print(f"logged to {where}: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in logged.items()))
+    return 0
+
+
+def refined_labels(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """SegConvNet's voxel labels from a run's segments.npz, if it has them."""
+    path = run_dir / "segments.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            if "refined_centers" not in z.files:
+                return None
+            return z["refined_centers"], z["refined_labels"]
+    except (OSError, ValueError) as e:
+        raise CliError(f"{path}: unreadable ({e})") from e
 
 
 def _per_class(result) -> dict[str, Any]:
     return {"per_class": result.per_class()}
 
 
-def add_parsers(sub: Any) -> None:
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """The options `config_from_args` reads."""
     fields = ", ".join(f.name for f in dataclasses.fields(MapperConfig))
+    p.add_argument("--config", default=None, help="YAML file with settings")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=f"override a setting ({fields})")
+    p.add_argument("--key-every", type=int, default=None, help="frames between key-frames (default 10)")
+    p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
+    p.add_argument("--oracle-labels", action="store_true", help="fuse the dataset's own labels instead of the LPN")
+
+
+def add_parsers(sub: Any) -> None:
     p = sub.add_parser(
         "run",
         help="map an RGB-D sequence into a labelled 3D map",
@@ -139,12 +240,19 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--out", default="semlaps-runs", help="output folder (default ./semlaps-runs)")
     p.add_argument("--dataloader", choices=[k for k in LAYOUTS], default=None, help="layout (default: detected)")
     p.add_argument("-n", "--frames", type=int, default=None, help="map only the first N frames")
-    p.add_argument("--config", default=None, help="YAML file with settings")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=f"override a setting ({fields})")
-    p.add_argument("--key-every", type=int, default=None, help="frames between key-frames (default 10)")
-    p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
-    p.add_argument("--oracle-labels", action="store_true", help="fuse the dataset's own labels instead of the LPN")
+    add_config_arguments(p)
     p.add_argument("--save-labels", action="store_true", help="also write the 2D label image of each key-frame")
+    mcap = p.add_argument_group("MCAP logs (chosen automatically when unambiguous)")
+    helps = {
+        "color_topic": "the colour image topic",
+        "depth_topic": "the depth image topic",
+        "info_topic": "the camera info topic",
+        "pose_topic": "a camera pose topic (PoseStamped or Odometry) instead of /tf",
+        "world_frame": "the world frame in /tf (default: the root above the camera)",
+        "camera_frame": "the camera frame in /tf (default: the depth images' frame_id)",
+    }
+    for name in MCAP_OPTIONS:
+        mcap.add_argument(f"--{name.replace('_', '-')}", default=None, help=helps[name])
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -152,11 +260,45 @@ def add_parsers(sub: Any) -> None:
         help="score a run's map against a labelled ground-truth mesh",
         description="Transfers the map's labels to the vertices of a ScanNet-style *_vh_clean_2.labels.ply "
         "(NYU40 'label' per vertex; the generator writes the same) by the nearest labelled voxel, and "
-        "prints per-class IoU and accuracy with mIoU and mAcc (ScanNet's class order).",
+        "prints per-class IoU and accuracy with mIoU and mAcc (ScanNet's class order). Scores SegConvNet's "
+        "labels when the run has them (segments.npz), else (or with --fused) Bayesian fusion's.",
     )
     p.add_argument("run", help="a run folder (e.g. OUT/latest)")
     p.add_argument("gt_mesh", help="ground-truth mesh .ply with a per-vertex label")
     p.add_argument("--radius", type=float, default=0.05, help="label transfer radius in metres (default 0.05)")
     p.add_argument("--observed-only", action="store_true", help="score only vertices the map has a label for")
-    p.add_argument("--json", action="store_true", help="print one JSON object (miou, macc, per_class)")
+    p.add_argument("--fused", action="store_true", help="score Bayesian fusion's labels, not SegConvNet's")
+    p.add_argument("--json", action="store_true", help="print one JSON object (miou, macc, labels, per_class)")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "render",
+        help="save a picture of a run's labelled mesh (no viewer needed)",
+        description="Renders mesh.ply of a run (or any .ply mesh) from an oblique view above, in class colours "
+        "with a legend (or in colour with --rgb), to a PNG. The ceiling is clipped away.",
+    )
+    p.add_argument("run", help="a run folder (e.g. OUT/latest) or a .ply mesh")
+    p.add_argument("--out", default="mesh.png", help="picture to write (default mesh.png)")
+    p.add_argument("--rgb", action="store_true", help="the colour mesh (mesh_rgb.ply) instead of class colours")
+    p.add_argument("--width", type=int, default=1200, help="picture width in pixels (default 1200)")
+    p.add_argument("--azimuth", type=float, default=-60.0, help="view direction about the vertical, degrees")
+    p.add_argument("--elevation", type=float, default=55.0, help="view angle above the horizon, degrees")
+    p.add_argument("--up", default="z", help="the world's vertical axis: x, y, z, -x, -y or -z (default z)")
+    p.add_argument(
+        "--clip-height", type=float, default=2.0, help="leave out what is higher above the floor, metres (0: keep all)"
+    )
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser(
+        "view",
+        help="show a run in rerun (needs the viz extra)",
+        description="Logs a run folder to rerun: the labelled and colour meshes, the segments, the saved 2D "
+        "label images (run --save-labels) and, with --data, the camera path and its frames. Opens the "
+        "viewer, or writes an .rrd file with --save (open it later with `rerun FILE.rrd`).",
+    )
+    p.add_argument("run", help="a run folder (e.g. OUT/latest)")
+    p.add_argument("--data", default=None, help="the run's sequence, to log its frames and camera path")
+    p.add_argument("--dataloader", choices=[k for k in LAYOUTS], default=None, help="layout (default: detected)")
+    p.add_argument("--every", type=int, default=5, help="log every N-th frame of --data (default 5)")
+    p.add_argument("--save", default=None, help="write this .rrd file instead of opening the viewer")
+    p.set_defaults(func=cmd_view)

@@ -58,11 +58,19 @@ def evaluate_on_mesh(
     nyu40: np.ndarray,
     radius: float = 0.05,
     mask: np.ndarray | None = None,
+    refined: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[Scores, float]:
     """Scores of the map's labels transferred (nearest labelled voxel within `radius`)
     to the mesh vertices selected by `mask` (all by default), and the share selected.
-    Vertices with no labelled voxel in range count as predicted "unlabelled"."""
-    t = vmap.transfer_labels(np.ascontiguousarray(vertices, dtype=np.float32), radius=radius)
+    Vertices with no labelled voxel in range count as predicted "unlabelled".
+    `refined` (voxel centres, labels), e.g. SegConvNet's, replace the fused labels
+    where a refined voxel is in range."""
+    points = np.ascontiguousarray(vertices, dtype=np.float32)
+    predicted = vmap.transfer_labels(points, radius=radius)["labels"].astype(np.int64)
+    if refined is not None:
+        from .pipeline import labels_at
+
+        predicted = labels_at(refined[0], np.asarray(refined[1], np.int64), points, radius, fallback=predicted)
     keep = np.ones(len(vertices), bool) if mask is None else np.asarray(mask, bool)
     truth = nyu40_to_scannet20(nyu40)
-    return scores(confusion_matrix(truth[keep], t["labels"][keep].astype(np.int64))), float(keep.mean())
+    return scores(confusion_matrix(truth[keep], predicted[keep])), float(keep.mean())

@@ -4,8 +4,8 @@ whole sequence with its outputs on disk.
 Per frame the depth (+ colour) is integrated into the voxel map. On key-frames (every
 `key_every` frames) the LPN labels the frame (sequentially, reusing its cached prior
 views), the probabilities are fused into the map, and QPOS follows the map's changed
-blocks incrementally. (SegConvNet refinement is not wired in yet.) Every stage is
-timed on every frame.
+blocks incrementally, and SegConvNet refines the segments' labels, re-running only
+what the changed segments affect. Every stage is timed on every frame.
 """
 
 from __future__ import annotations
@@ -31,8 +31,9 @@ from . import _core
 from .datasets.base import Dataset, Frame
 from .mapping import oracle_labeller
 from .meshes import write_mesh
+from .segments import TooFewSegments, map_segments
 
-STAGES = ("integrate", "lpn", "fusion", "qpos")
+STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv")
 
 
 @dataclass
@@ -52,6 +53,9 @@ class MapperConfig:
     oracle_labels: bool = False  # fuse the dataset's own labels instead of the LPN's
     qpos: bool = True
     segment_size: float = 60.0
+    segconv: bool = True  # refine segment labels with SegConvNet (needs qpos)
+    segconv_model: str | None = None  # default: the shipped demo model
+    segconv_every: int = 1  # key-frames between refinements (the outputs are always refined)
     mesh_min_weight: float = 2.0
     fusion_tolerance: float = 0.05
 
@@ -109,9 +113,17 @@ class Mapper:
                 device=cfg.device,
                 threads=cfg.threads,
             )
+        self.refiner = None
+        if cfg.segconv and cfg.qpos:
+            from .runtime.segconv import IncrementalSegConv, SegConvRuntime
+
+            self.refiner = IncrementalSegConv(SegConvRuntime(cfg.segconv_model, cfg.device, cfg.threads))
+        self.refined: Refined | None = None
         self.timings: list[dict[str, float]] = []
         self._frames = 0
+        self._key_frames = 0
         self._qpos_revision = 0
+        self._refined_revision = -1
 
     def step(self, frame: Frame) -> FrameResult:
         cfg = self.config
@@ -141,12 +153,44 @@ class Mapper:
                 s = self.map.surface(min_weight=cfg.mesh_min_weight, blocks=blocks)
                 self.segments.update(blocks, s["voxels"], s["centers"], s["normals"])
                 ms["qpos"] = _since(t)
+            if self.refiner is not None and self._key_frames % cfg.segconv_every == 0:
+                t = time.perf_counter()
+                self.refine()
+                ms["segconv"] = _since(t)
+            self._key_frames += 1
         ms["total"] = sum(ms[s] for s in STAGES)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
         return FrameResult(frame.index, key, labels, ms)
 
+    def refine(self) -> Refined | None:
+        """SegConvNet's labels for the current segments (incrementally; nothing to do
+        when the map has not changed since the last call). None while the map has
+        fewer segments than the model's K."""
+        if self.refiner is None or self.segments is None:
+            return None
+        if self._refined_revision == self.map.revision:
+            return self.refined
+        try:
+            seg = map_segments(self.map, self.segments, self.refiner.runtime.k)
+        except TooFewSegments:
+            return None
+        probs = self.refiner.update(seg.ids, seg.inputs)
+        labels = probs.argmax(axis=1).astype(np.uint8)
+        self.refined = Refined(seg.ids, labels, seg.voxels, seg.centers, seg.voxel_segment)
+        self._refined_revision = self.map.revision
+        return self.refined
+
     def mesh(self) -> dict[str, np.ndarray]:
-        return self.map.mesh(min_weight=self.config.mesh_min_weight)
+        """The map's mesh; its labels are SegConvNet's where the map has been refined,
+        else Bayesian fusion's."""
+        mesh = self.map.mesh(min_weight=self.config.mesh_min_weight)
+        refined = self.refine()
+        if refined is not None and len(mesh["vertices"]):
+            mesh["fused_labels"] = mesh["labels"]
+            mesh["labels"] = refined.labels_at(
+                mesh["vertices"], radius=1.5 * self.config.voxel_size, fallback=mesh["labels"]
+            )
+        return mesh
 
     def timing_summary(self) -> dict[str, dict[str, float]]:
         """Median and 90th percentile ms per stage, over all frames and over key-frames."""
@@ -160,6 +204,39 @@ class Mapper:
                         "p90_ms": float(np.percentile(values, 90)),
                     }
         return out
+
+
+@dataclass
+class Refined:
+    """SegConvNet's labels of the map's segments, and the surface voxels they cover."""
+
+    ids: np.ndarray  # (S,) segment ids
+    segment_labels: np.ndarray  # (S,) uint8 class per segment
+    voxels: np.ndarray  # (N, 3) int64 voxel coordinates
+    centers: np.ndarray  # (N, 3) float32 voxel centres
+    voxel_segment: np.ndarray  # (N,) index into ids
+
+    @property
+    def voxel_labels(self) -> np.ndarray:
+        return self.segment_labels[self.voxel_segment]
+
+    def labels_at(self, points: np.ndarray, radius: float, fallback: np.ndarray | None = None) -> np.ndarray:
+        """The label of the nearest refined voxel within `radius` of each point
+        (`fallback`, or 0, where there is none)."""
+        return labels_at(self.centers, self.voxel_labels, points, radius, fallback)
+
+
+def labels_at(
+    centers: np.ndarray, labels: np.ndarray, points: np.ndarray, radius: float, fallback: np.ndarray | None = None
+) -> np.ndarray:
+    """Labels moved from voxel centres to points by the nearest centre within `radius`."""
+    nearest, _ = _core.nearest_points(
+        np.ascontiguousarray(centers, np.float32), np.ascontiguousarray(points, np.float32), radius
+    )
+    out = np.zeros(len(points), labels.dtype) if fallback is None else np.asarray(fallback).astype(labels.dtype)
+    found = nearest >= 0
+    out[found] = labels[nearest[found]]
+    return out
 
 
 def _since(t: float) -> float:
@@ -189,7 +266,12 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
     mapper.map.save(run / "map.semlaps")
     if mapper.segments is not None:
         voxels, seg = mapper.segments.assignments()
-        np.savez_compressed(run / "segments.npz", voxels=voxels, segments=seg)
+        extra = {}
+        if mapper.refined is not None:
+            r = mapper.refined
+            extra = {"refined_centers": r.centers, "refined_labels": r.voxel_labels,
+                     "segment_ids": r.ids, "segment_labels": r.segment_labels}  # fmt: skip
+        np.savez_compressed(run / "segments.npz", voxels=voxels, segments=seg, **extra)
     if mapper.timings:
         with open(run / "timing.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(mapper.timings[0]))
@@ -203,6 +285,7 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
         "triangles": len(mesh["faces"]),
         "segments": mapper.segments.segment_count if mapper.segments is not None else None,
         "labeller": "oracle" if mapper.runtime is None else mapper.runtime.name,
+        "refined": mapper.refined is not None,
         "timing": mapper.timing_summary(),
     }
     (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

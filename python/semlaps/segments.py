@@ -1,12 +1,15 @@
-"""Segment-level inputs of SegConvNet from a segment table (`_core.segment_table_voxels`
-or `_mesh`): numpy only, so the runtime can build them without torch."""
+"""Segments as SegConvNet sees them: the network's inputs from a segment table, and the
+segments of a live map (incremental QPOS over a voxel map). numpy only, so the runtime
+builds them without torch."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from . import _core
 from .classes import NUM_CLASSES
 
 
@@ -33,3 +36,34 @@ def segconv_inputs(table: dict[str, Any]) -> dict[str, np.ndarray]:
         "covariances": covariances,
         "neighbours": np.asarray(table["knn"], np.int64),
     }
+
+
+class TooFewSegments(ValueError):
+    """The map has fewer segments than SegConvNet's K (early in a sequence)."""
+
+
+@dataclass
+class MapSegments:
+    """The segments of a map at one moment."""
+
+    ids: np.ndarray  # (S,) the segmenter's stable ids, ascending
+    inputs: dict[str, np.ndarray]  # SegConvNet's inputs, rows in the order of `ids`
+    counts: np.ndarray  # (S,) voxels per segment
+    voxels: np.ndarray  # (N, 3) int64 the segmented surface voxels
+    centers: np.ndarray  # (N, 3) float32 their centres
+    voxel_segment: np.ndarray  # (N,) row 0..S-1 of each voxel's segment
+
+
+def map_segments(vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, k: int) -> MapSegments:
+    """The segments `qpos` keeps for `vmap`, with their table built from QPOS's running
+    statistics and the map's colours and fused probabilities. Raises TooFewSegments
+    when there are fewer than `k`."""
+    if qpos.segment_count < k:
+        raise TooFewSegments(
+            f"the map has {qpos.segment_count} segments, fewer than the K = {k} neighbours SegConvNet takes"
+        )
+    table = qpos.table(vmap, k)
+    ids = table["ids"].astype(np.int64)
+    voxels, seg = qpos.assignments()
+    centers = ((voxels + 0.5) * vmap.voxel_size).astype(np.float32)
+    return MapSegments(ids, segconv_inputs(table), table["counts"], voxels, centers, np.searchsorted(ids, seg))

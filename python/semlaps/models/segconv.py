@@ -28,9 +28,14 @@ _EPS = 1e-9
 
 
 def pair_features(
-    centres: torch.Tensor, normals: torch.Tensor, covariances: torch.Tensor, neighbours: torch.Tensor
+    centres: torch.Tensor,
+    normals: torch.Tensor,
+    covariances: torch.Tensor,
+    neighbours: torch.Tensor,
+    rows: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """phi_xy (S, K, 10) for every segment x and neighbour y:
+    """phi_xy (R, K, 10) for the segments x = `rows` (all by default; `neighbours` holds
+    their (R, K) lists) and each neighbour y:
     [n_x.n_y, r^.n_x, r^.n_y, n_y.v, n_y.w, r.n_x, r.(n_y x n_x), |r|, sigma_x, sigma_y]
     with r = s_y - s_x, r^ = r/|r|, (r^, v, w) the orthonormal frame Gram-Schmidt builds
     from r^ and n_x (w = r^ x v), and sigma = sqrt(r^T Sigma r^), the spread of each
@@ -41,12 +46,16 @@ def pair_features(
     Where n_x is parallel to r^, v is any unit vector perpendicular to r^ (chosen from
     the coordinate axes), so phi stays finite (n_y.v and n_y.w then depend on that choice).
     """
-    nx = normals[:, None, :].expand(-1, neighbours.shape[1], -1)
+    if rows is not None:
+        centres_x, normals_x, covariances_x = centres[rows], normals[rows], covariances[rows]
+    else:
+        centres_x, normals_x, covariances_x = centres, normals, covariances
+    nx = normals_x[:, None, :].expand(-1, neighbours.shape[1], -1)
     ny = normals[neighbours]
-    r = centres[neighbours] - centres[:, None, :]
+    r = centres[neighbours] - centres_x[:, None, :]
     dist = r.norm(dim=-1, keepdim=True)
     has_r = dist > 1e-9
-    r_hat = torch.where(has_r, r / dist.clamp(min=_EPS), torch.zeros_like(r))
+    r_hat = r / dist.clamp(min=_EPS)  # 0 where r = 0
     # v: n_x without its r^ component; if that vanishes, an axis perpendicular to r^.
     v = nx - (nx * r_hat).sum(-1, keepdim=True) * r_hat
     v_norm = v.norm(dim=-1, keepdim=True)
@@ -56,16 +65,17 @@ def pair_features(
     fallback = fallback / fallback.norm(dim=-1, keepdim=True).clamp(min=_EPS)
     v = torch.where(v_norm > 1e-6, v / v_norm.clamp(min=_EPS), fallback)
     v = torch.where(has_r, v, nx)
-    w = torch.where(has_r, torch.cross(r_hat, v, dim=-1), torch.zeros_like(v))
+    w = torch.cross(r_hat, v, dim=-1)  # 0 where r^ = 0
 
     def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return (a * b).sum(-1)
 
     def spread(cov: torch.Tensor) -> torch.Tensor:
-        q = torch.einsum("skc,skcd,skd->sk", r_hat, cov, r_hat)
+        # r^T Sigma r, written out: onnxruntime's Einsum is several times slower.
+        q = (r_hat.unsqueeze(-1) * cov * r_hat.unsqueeze(-2)).sum(dim=(-2, -1))
         return q.clamp(min=0.0).sqrt()
 
-    cov_x = covariances[:, None].expand(-1, neighbours.shape[1], -1, -1)
+    cov_x = covariances_x[:, None]  # broadcast over the neighbours
     cov_y = covariances[neighbours]
     return torch.stack(
         [
@@ -117,11 +127,18 @@ class SegConv(nn.Module):
         self.out = nn.Linear(m * hidden, cout)
         self.norm = nn.LayerNorm(cout)
 
-    def forward(self, features: torch.Tensor, kernel_in: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
-        weights = self.weight_net(kernel_in)  # (S, K, M)
-        values = self.feature_net(features)[neighbours]  # (S, K, C)
-        mixed = torch.einsum("skm,skc->smc", weights, values).flatten(1)  # (S, M*C)
+    def values(self, features: torch.Tensor) -> torch.Tensor:
+        """Phi(SF_in(y)) per segment: what the layer gathers from each neighbour."""
+        return self.feature_net(features)
+
+    def combine(self, kernel_in: torch.Tensor, neighbour_values: torch.Tensor) -> torch.Tensor:
+        """SF_out(x) from x's kernel inputs (R, K, ·) and its neighbours' values (R, K, C)."""
+        weights = self.weight_net(kernel_in)  # (R, K, M)
+        mixed = torch.matmul(weights.transpose(1, 2), neighbour_values).flatten(1)  # (R, M*C)
         return torch.relu(self.norm(self.out(mixed)))
+
+    def forward(self, features: torch.Tensor, kernel_in: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        return self.combine(kernel_in, self.values(features)[neighbours])
 
 
 class SegConvNet(nn.Module):
@@ -134,13 +151,20 @@ class SegConvNet(nn.Module):
             layers.append(SegConv(c, cfg.channels, cfg.kernel_inputs, cfg.kernel_weights))
             c = cfg.channels
         self.layers = nn.ModuleList(layers)
-        self.classifier = nn.Linear(c, cfg.num_classes)
+        # The classifier also sees the segment's own inputs, and fusion's log-probabilities
+        # (scaled by a learnt gate) are added to its logits: the network starts from
+        # fusion's answer and learns what to correct.
+        self.classifier = nn.Linear(c + cin, cfg.num_classes)
+        self.prior_gate = nn.Parameter(torch.ones(()))
 
-    def kernel_inputs(self, centres, normals, covariances, neighbours) -> torch.Tensor:
-        rel = centres[neighbours] - centres[:, None, :]
+    def kernel_inputs(self, centres, normals, covariances, neighbours, rows=None) -> torch.Tensor:
+        """W's inputs (R, K, ·) for the segments `rows` (all by default), whose neighbour
+        lists `neighbours` holds."""
+        own = centres if rows is None else centres[rows]
+        rel = centres[neighbours] - own[:, None, :]
         if not self.config.view_invariant:
             return rel
-        phi = pair_features(centres, normals, covariances, neighbours)
+        phi = pair_features(centres, normals, covariances, neighbours, rows)
         if not self.config.directional_variances:
             phi = phi[..., : PHI_DIM - 2]
         return torch.cat([rel, phi], dim=-1)
@@ -148,6 +172,50 @@ class SegConvNet(nn.Module):
     def forward(self, features, centres, normals, covariances, neighbours) -> torch.Tensor:
         """Logits (S, classes). `features` (S, in_features): probabilities first, then the
         9 geometric values (dropped when the config says so)."""
+        self.check(features, covariances, neighbours)
+        x = own = self._inputs(features)
+        kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours)
+        for layer in self.layers:
+            x = layer(x, kernel_in, neighbours)
+        return self._logits(x, own)
+
+    def update(self, features, centres, normals, covariances, neighbours, rows, caches, at=None):
+        """The network re-run on part of the segments only, given what an earlier run
+        left (exact: equal to `forward` on the current inputs when the caches and
+        `rows` are right).
+
+        `rows` holds L + 1 ascending index tensors: rows[0] the segments whose input features
+        changed, rows[l] the segments whose layer-l output must be recomputed (those
+        with a changed neighbour list, or a neighbour whose geometry or layer-(l-1)
+        output changed). `caches` holds, per layer l, the (S, C) values Phi_l of every
+        segment from the earlier run (anything for rows that get recomputed). `at[l]`
+        gives the positions of rows[l + 1] within rows[L] (found here when not given;
+        the ONNX graph takes them as inputs). Returns the logits of rows[L] and the
+        updated caches."""
+        # Kernel inputs once, for the last (largest) row set; earlier layers take theirs
+        # by position: rows[l] lies within rows[L], both ascending.
+        last = rows[-1]
+        kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours[last], last)
+        x = self._inputs(features[rows[0]])
+        values, out = self.layers[0].values(x), []
+        for i, layer in enumerate(self.layers):
+            v = caches[i].index_copy(0, rows[i], values)
+            out.append(v)
+            r = rows[i + 1]
+            where = torch.searchsorted(last, r) if at is None else at[i]
+            h = layer.combine(kernel_in[where], v[neighbours[r]])
+            if i + 1 < len(self.layers):
+                values = self.layers[i + 1].values(h)
+        return self._logits(h, self._inputs(features[r])), *out
+
+    def _logits(self, h: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        prior = own[:, : self.config.num_classes].clamp(min=1e-3).log()
+        return self.classifier(torch.cat([h, own], dim=1)) + self.prior_gate * prior
+
+    def _inputs(self, features: torch.Tensor) -> torch.Tensor:
+        return features if self.config.geometric_inputs else features[:, : self.config.num_classes]
+
+    def check(self, features, covariances, neighbours) -> None:
         if features.shape[1] != self.config.in_features:
             raise ValueError(f"expected {self.config.in_features} features per segment, got {features.shape[1]}")
         if neighbours.shape[0] != features.shape[0]:
@@ -156,40 +224,70 @@ class SegConvNet(nn.Module):
             raise ValueError("neighbour indices must lie in 0..S-1")
         if not torch.isfinite(covariances).all():
             raise ValueError("segment covariances must be finite")
-        x = features if self.config.geometric_inputs else features[:, : self.config.num_classes]
-        kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours)
-        for layer in self.layers:
-            x = layer(x, kernel_in, neighbours)
-        return self.classifier(x)
 
 
-INPUT_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
+GEOMETRY_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
 ONNX_FORMAT = "semlaps-segconv-onnx"
 
 
+class _UpdateStep(nn.Module):
+    """`SegConvNet.update` with flat arguments, the form the ONNX graph has."""
+
+    def __init__(self, model: SegConvNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args):
+        n = len(self.model.layers)
+        geometry, rows, at, caches = args[:5], args[5 : 6 + n], args[6 + n : 6 + 2 * n], args[6 + 2 * n :]
+        return self.model.update(*geometry, list(rows), list(caches), list(at))
+
+
+def onnx_names(layers: int) -> tuple[list[str], list[str]]:
+    """Input and output names of the exported graph."""
+    inputs = [
+        *GEOMETRY_NAMES,
+        *(f"rows{i}" for i in range(layers + 1)),
+        *(f"at{i}" for i in range(layers)),
+        *(f"cache{i}" for i in range(layers)),
+    ]
+    return inputs, ["logits", *(f"values{i}" for i in range(layers))]
+
+
 def export_onnx(model: SegConvNet, path: str | os.PathLike[str], k: int = 16) -> None:
-    """Writes `model` as ONNX with a dynamic number of segments (K is fixed at `k`) and
-    the config in the metadata (key `semlaps`). The input checks of `forward` are not
-    part of the graph: the runtime makes them."""
+    """Writes `model`'s update step (`SegConvNet.update`) as ONNX, with dynamic numbers
+    of segments and of rows (K is fixed at `k`) and the config in the metadata (key
+    `semlaps`). A full run is the update of every row with empty caches. The input
+    checks of `forward` are not part of the graph: the runtime makes them."""
     from .export import write_onnx
 
     model = model.eval()
+    n = len(model.layers)
     s = max(k, 2)
     centres = torch.rand(s, 3)
+    rows = [torch.arange(s) for _ in range(n + 1)]
     example = (
         torch.rand(s, model.config.in_features),
         centres,
         torch.nn.functional.normalize(torch.randn(s, 3), dim=1),
         torch.eye(3).expand(s, 3, 3) * 0.01,
         torch.cdist(centres, centres).argsort(1)[:, :k],
+        *rows,
+        *rows[1:],
+        *(torch.zeros(s, layer.feature_net[-1].out_features) for layer in model.layers),
     )
+    inputs, outputs = onnx_names(n)
+    axes = {name: {0: "segments"} for name in (*GEOMETRY_NAMES, *inputs[6 + 2 * n :], *outputs[1:])}
+    axes.update({f"rows{i}": {0: f"rows{i}"} for i in range(n + 1)})
+    axes.update({f"at{i}": {0: f"rows{i + 1}"} for i in range(n)})
+    axes["logits"] = {0: f"rows{n}"}
     config = {f: getattr(model.config, f) for f in model.config.__dataclass_fields__}
     write_onnx(
-        model,
+        _UpdateStep(model),
         example,
         Path(path),
-        INPUT_NAMES,
-        ["logits"],
-        {name: {0: "segments"} for name in (*INPUT_NAMES, "logits")},
-        {"format": ONNX_FORMAT, "config": config, "k": k},
+        inputs,
+        outputs,
+        axes,
+        {"format": ONNX_FORMAT, "config": config, "k": k, "layers": n, "channels": model.config.channels},
     )

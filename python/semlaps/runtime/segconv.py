@@ -1,8 +1,10 @@
-"""SegConvNet inference with onnxruntime (numpy only, no torch)."""
+"""SegConvNet inference with onnxruntime (numpy only, no torch): full runs, and exact
+incremental runs that recompute only what depends on the segments that changed."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -10,36 +12,145 @@ import numpy as np
 from .lpn import ModelError, open_session
 
 ONNX_FORMAT = "semlaps-segconv-onnx"
-INPUT_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
+GEOMETRY_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "segconv-k32.onnx"
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
 
 
 class SegConvRuntime:
     """Class probabilities (S, 21) of segments from their SegConvNet inputs
-    (`semlaps.segments.segconv_inputs`)."""
+    (`semlaps.segments.segconv_inputs`). The graph is the network's update step
+    (`SegConvNet.update`); `__call__` runs it on every segment."""
 
-    def __init__(self, model: str | Path, threads: int | None = None):
-        self.path = Path(model)
-        self.session = open_session(self.path, threads=threads)
+    def __init__(self, model: str | Path | None = None, device: str = "cpu", threads: int | None = None):
+        self.path = Path(model) if model is not None else DEFAULT_MODEL
+        self.session = open_session(self.path, device=device, threads=threads)
         raw = self.session.get_modelmeta().custom_metadata_map.get("semlaps")
         meta = json.loads(raw) if raw else {}
-        if meta.get("format") != ONNX_FORMAT:
-            raise ModelError(f"{self.path}: not a semlaps SegConvNet export")
+        if meta.get("format") != ONNX_FORMAT or "layers" not in meta:
+            raise ModelError(f"{self.path}: not a semlaps SegConvNet export (or one from an older version)")
         self.k = int(meta["k"])
+        self.layers = int(meta["layers"])
+        self.channels = int(meta["channels"])
         self.in_features = int(meta["config"]["in_features"])
+        self.config = meta["config"]
 
-    def __call__(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    def check(self, inputs: dict[str, np.ndarray]) -> None:
         f, nb = inputs["features"], inputs["neighbours"]
         s = len(f)
+        if s == 0:
+            raise ValueError("no segments (an empty map?)")
         if f.shape != (s, self.in_features):
             raise ValueError(f"expected features of shape (S, {self.in_features}), got {f.shape}")
         if nb.shape != (s, self.k):
             raise ValueError(f"this model takes K = {self.k} neighbours per segment, got shape {nb.shape}")
-        if nb.size and (nb.min() < 0 or nb.max() >= s):
+        if nb.min() < 0 or nb.max() >= s:
             raise ValueError("neighbour indices must lie in 0..S-1")
         if not np.isfinite(inputs["covariances"]).all():
             raise ValueError("segment covariances must be finite")
+
+    def step(
+        self, inputs: dict[str, np.ndarray], rows: list[np.ndarray], caches: list[np.ndarray]
+    ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """One run of the graph: logits of rows[-1] and the updated per-layer caches."""
+        self.check(inputs)
         feed = {name: np.ascontiguousarray(inputs[name], np.int64 if name == "neighbours" else np.float32)
-                for name in INPUT_NAMES}  # fmt: skip
-        logits = self.session.run(None, feed)[0]
-        e = np.exp(logits - logits.max(axis=1, keepdims=True))
-        return e / e.sum(axis=1, keepdims=True)
+                for name in GEOMETRY_NAMES}  # fmt: skip
+        feed.update({f"rows{i}": np.ascontiguousarray(r, np.int64) for i, r in enumerate(rows)})
+        # Where each layer's rows sit within the last layer's (all ascending).
+        feed.update({f"at{i}": np.searchsorted(rows[-1], r).astype(np.int64) for i, r in enumerate(rows[1:])})
+        feed.update({f"cache{i}": np.ascontiguousarray(c, np.float32) for i, c in enumerate(caches)})
+        logits, *values = self.session.run(None, feed)
+        return logits, values
+
+    def __call__(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+        s = len(inputs["features"])
+        every = np.arange(s, dtype=np.int64)
+        empty = np.zeros((s, self.channels), np.float32)
+        logits, _ = self.step(inputs, [every] * (self.layers + 1), [empty] * self.layers)
+        return softmax(logits)
+
+
+@dataclass
+class UpdateStats:
+    segments: int
+    changed: int  # segments with new input features or geometry, or new neighbours
+    recomputed: int  # segments whose last layer was re-run
+
+
+class IncrementalSegConv:
+    """SegConvNet kept up to date with a changing segment map, exactly.
+
+    `update(ids, inputs)` takes the current segments (stable ids, e.g. from
+    `_core.IncrementalQpos`, and their inputs) and returns every segment's probabilities,
+    as a full run would, while re-running each layer only where its output can differ:
+    a segment's layer-l output depends on its own and its K neighbours' geometry, its
+    neighbour list, and its neighbours' layer-(l-1) outputs."""
+
+    def __init__(self, runtime: SegConvRuntime):
+        self.runtime = runtime
+        self.ids = np.zeros(0, np.int64)
+        self.inputs: dict[str, np.ndarray] = {}
+        self.caches: list[np.ndarray] = []
+        self.logits = np.zeros((0, 0), np.float32)
+        self.last = UpdateStats(0, 0, 0)
+
+    def update(self, ids: np.ndarray, inputs: dict[str, np.ndarray]) -> np.ndarray:
+        rt = self.runtime
+        rt.check(inputs)
+        ids = np.asarray(ids, np.int64)
+        s = len(ids)
+        if ids.shape != (s,) or s != len(inputs["features"]) or len(np.unique(ids)) != s:
+            raise ValueError("ids must be one distinct id per segment")
+        # Where each segment was in the last run (-1: new).
+        old = np.full(s, -1, np.int64)
+        if len(self.ids):
+            order = np.argsort(self.ids)
+            at = order[np.minimum(np.searchsorted(self.ids, ids, sorter=order), len(order) - 1)]
+            old = np.where(self.ids[at] == ids, at, -1)
+        known = old >= 0
+        kept = np.flatnonzero(known)
+
+        def differs(name: str) -> np.ndarray:
+            d = np.ones(s, bool)
+            if kept.size:
+                a, b = inputs[name][kept], self.inputs[name][old[kept]]
+                d[kept] = (a != b).reshape(len(kept), -1).any(axis=1)
+            return d
+
+        features_changed = differs("features")
+        geometry_changed = differs("centres") | differs("normals") | differs("covariances")
+        neighbours = np.asarray(inputs["neighbours"], np.int64)
+        lists_changed = np.ones(s, bool)
+        if kept.size:
+            now = ids[neighbours[kept]]
+            before = self.ids[self.inputs["neighbours"][old[kept]]]
+            lists_changed[kept] = (now != before).any(axis=1)
+
+        rows = [np.flatnonzero(features_changed)]
+        dirty = features_changed
+        for _ in range(rt.layers):
+            dirty = lists_changed | (dirty | geometry_changed)[neighbours].any(axis=1)
+            rows.append(np.flatnonzero(dirty))
+
+        caches = []
+        for i in range(rt.layers):
+            c = np.zeros((s, rt.channels), np.float32)
+            if kept.size:
+                c[kept] = self.caches[i][old[kept]]
+            caches.append(c)
+        logits = np.zeros((s, rt.config["num_classes"]), np.float32)
+        if kept.size:
+            logits[kept] = self.logits[old[kept]]
+        if rows[-1].size:
+            new_logits, caches = rt.step(inputs, rows, caches)
+            logits[rows[-1]] = new_logits
+        self.ids, self.caches, self.logits = ids.copy(), caches, logits
+        self.inputs = {name: np.array(inputs[name]) for name in GEOMETRY_NAMES}
+        self.inputs["neighbours"] = neighbours.copy()
+        self.last = UpdateStats(s, int((features_changed | geometry_changed | lists_changed).sum()), len(rows[-1]))
+        return softmax(logits)

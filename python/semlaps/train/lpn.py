@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import pickle
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -20,7 +18,6 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
@@ -29,14 +26,12 @@ from ..classes import NUM_CLASSES
 from ..datasets import Dataset
 from ..evaluation import confusion_matrix, scores
 from ..models.lpn import LPN, LPNConfig
+from . import common
+from .common import CheckpointError, device_for, distributed, enet_weights, to_device, weighted_ce
 from .samples import Augment, MultiViewSamples
 
 CHECKPOINT_FORMAT = "semlaps-lpn-checkpoint"
 CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(ValueError):
-    """A checkpoint is unreadable or belongs to another model variant."""
 
 
 # -- class weights -------------------------------------------------------------------
@@ -49,19 +44,6 @@ def label_histogram(datasets: Sequence[Dataset], every: int = 10) -> np.ndarray:
                 raise ValueError(f"{ds.name}: frame {i} has no labels")
             counts += np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
     return counts
-
-
-def enet_weights(counts: np.ndarray, c: float = 1.02) -> np.ndarray:
-    """ENet class weighting 1 / ln(c + p_class), p over the labelled pixels; class 0
-    (unlabelled) gets weight 0."""
-    counts = np.asarray(counts, np.float64).copy()
-    counts[0] = 0
-    total = counts.sum()
-    if total == 0:
-        raise ValueError("no labelled pixel to compute class weights from")
-    w = 1.0 / np.log(c + counts / total)
-    w[0] = 0.0
-    return w.astype(np.float32)
 
 
 def save_class_weights(path: Path, counts: np.ndarray, weights: np.ndarray) -> None:
@@ -80,14 +62,6 @@ def load_class_weights(path: Path) -> np.ndarray:
 
 
 # -- loss ----------------------------------------------------------------------------
-def weighted_ce(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Class-weighted cross-entropy averaged over labelled pixels (target 0 ignored);
-    0 when nothing is labelled (instead of NaN)."""
-    per_pixel = F.cross_entropy(logits, target, weight=weight, ignore_index=0, reduction="none")
-    norm = weight[target].sum()
-    return per_pixel.sum() / norm.clamp(min=1e-6)
-
-
 def lpn_loss(
     ref_logits: torch.Tensor,
     own_logits: torch.Tensor,
@@ -108,20 +82,13 @@ def lpn_loss(
 
 # -- checkpoints ---------------------------------------------------------------------
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, tmp)
-    os.replace(tmp, path)
+    common.save_checkpoint(path, state, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
 
 
 def load_checkpoint(path: Path, expect: LPNConfig | None = None) -> dict[str, Any]:
     """The checkpoint at `path`; CheckpointError if it is not one, or if `expect` is
     given and the checkpoint holds a different variant."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as e:
-        raise CheckpointError(f"{path}: cannot read checkpoint ({e})") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a semlaps LPN checkpoint")
+    ckpt = common.read_checkpoint(path, CHECKPOINT_FORMAT, "LPN")
     config = LPNConfig.from_dict(ckpt["config"])
     if expect is not None and config != expect:
         diff = {k: (v, expect.to_dict()[k]) for k, v in config.to_dict().items() if expect.to_dict()[k] != v}
@@ -173,33 +140,13 @@ class TrainOptions:
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
 
 
-def _distributed() -> tuple[int, int]:
-    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
-        if not dist.is_initialized():
-            dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _device(rank: int) -> torch.device:
-    if torch.cuda.is_available():
-        local = int(os.environ.get("LOCAL_RANK", rank))
-        torch.cuda.set_device(local)
-        return torch.device("cuda", local)
-    return torch.device("cpu")
-
-
-def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-
-
 @torch.no_grad()
 def validate(model: LPN, samples: MultiViewSamples, device: torch.device, batch_size: int = 4) -> dict[str, Any]:
     """2D scores of the reference-view prediction over `samples` (no augmentation)."""
     model.eval()
     cm = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for batch in DataLoader(samples, batch_size=batch_size):
-        b = _to(batch, device)
+        b = to_device(batch, device)
         ref_logits, _ = model(b["rgb"], b["depth"], b["k"], b["pose"], b["ref"])
         truth = b["labels"][torch.arange(len(b["ref"])), b["ref"]]
         cm += confusion_matrix(truth.cpu().numpy(), ref_logits.argmax(1).cpu().numpy())
@@ -212,8 +159,8 @@ def train(options: TrainOptions, train_sets: Sequence[Dataset], val_sets: Sequen
     """Trains (or resumes) and returns the run's history; writes `last.pt`,
     `best.pt` (by validation mIoU, when there is validation data) and `history.json`
     into `options.out`."""
-    rank, world = _distributed()
-    device = _device(rank)
+    rank, world = distributed()
+    device = device_for(rank)
     torch.manual_seed(options.seed)
     out = Path(options.out)
     if rank == 0:
@@ -273,7 +220,7 @@ def train(options: TrainOptions, train_sets: Sequence[Dataset], val_sets: Sequen
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", unit="batch", disable=rank != 0)
         stop = False
         for batch in bar:
-            b = _to(batch, device)
+            b = to_device(batch, device)
             ref_logits, own_logits = net(b["rgb"], b["depth"], b["k"], b["pose"], b["ref"])
             loss = lpn_loss(ref_logits, own_logits, b["labels"], b["ref"], weight, options.aux, options.model.fusion)
             optimiser.zero_grad(set_to_none=True)

@@ -1,0 +1,151 @@
+"""SegConvNet's training data (`semlaps make-segments`): each scene is mapped by the real
+pipeline (LPN on key-frames, Bayesian fusion, incremental QPOS) and its segments are
+saved with their inputs, K nearest segments and majority ground-truth class.
+
+Needs no torch (the pipeline runs on onnxruntime). One `<scene>-f<frames>.npz` per snapshot
+(the map after part of the sequence, and at its end), each written atomically, and a
+`<scene>.done` mark, so an interrupted run resumes by skipping the scenes already done.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .. import _core
+from ..classes import NUM_CLASSES, nyu40_to_scannet20
+from ..datasets import Dataset, DatasetError, open_dataset
+from ..pipeline import Mapper, MapperConfig
+from ..segments import map_segments
+
+FORMAT = "semlaps-segments"
+VERSION = 1
+
+
+def ground_truth(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and NYU40 labels of the scene's labelled mesh: the generator's for a
+    synthetic sequence, `*_vh_clean_2.labels.ply` in a ScanNet scene folder."""
+    scene = getattr(dataset, "scene", None)
+    if scene is not None:
+        mesh = scene.gt_mesh()
+        return mesh["vertices"], mesh["labels"]
+    root = getattr(dataset, "root", None)
+    found = sorted(Path(root).glob("*_vh_clean_2.labels.ply")) if root is not None else []
+    if not found:
+        raise DatasetError(f"{dataset.name}: no ground-truth mesh (*_vh_clean_2.labels.ply) to label segments with")
+    from ..segmentation import read_mesh
+
+    mesh = read_mesh(found[0])
+    if "labels" not in mesh:
+        raise DatasetError(f"{found[0]}: the mesh has no per-vertex 'label' property")
+    return mesh["vertices"], mesh["labels"]
+
+
+def majority(classes: np.ndarray, groups: np.ndarray, count: int) -> np.ndarray:
+    """The most frequent class > 0 in each group (0 where a group has none)."""
+    votes = np.zeros((count, NUM_CLASSES), np.int64)
+    np.add.at(votes, (groups, classes), 1)
+    votes[:, 0] = 0
+    return np.where(votes.max(axis=1) > 0, votes.argmax(axis=1), 0).astype(np.int64)
+
+
+def scene_segments(
+    dataset: Dataset, config: MapperConfig, k: int, snapshots: int = 1, radius: float = 0.05
+) -> list[tuple[int, dict[str, np.ndarray]]]:
+    """Maps `dataset` and returns its segments after 1/n, 2/n, ... n/n of the frames
+    (n = `snapshots`; the pipeline refines partial maps too), each as (frames mapped,
+    data): SegConvNet's inputs, `labels` (S,) the majority class of each segment's
+    voxels, and per voxel its segment, true class and fused class (for voxel-level
+    scores). Snapshots with fewer than `k` segments are left out."""
+    vertices, nyu40 = ground_truth(dataset)
+    truth_classes = nyu40_to_scannet20(nyu40)
+    mapper = Mapper(config.updated({"segconv": False}))  # SegConvNet's inputs are fusion's labels
+    if mapper.segments is None:
+        raise ValueError("make-segments needs QPOS (qpos: true)")
+    at = {round(len(dataset) * (i + 1) / snapshots) for i in range(snapshots)}
+    out = []
+    for i in range(len(dataset)):
+        mapper.step(dataset[i])
+        if i + 1 not in at or mapper.segments.segment_count < k:
+            continue
+        seg = map_segments(mapper.map, mapper.segments, k)
+        nearest, _ = _core.nearest_points(vertices, seg.centers, radius)
+        truth = np.where(nearest >= 0, truth_classes[np.maximum(nearest, 0)], 0).astype(np.int64)
+        # Each voxel's own fused class (a radius under half a voxel reaches only itself).
+        fused = mapper.map.transfer_labels(seg.centers, radius=0.49 * config.voxel_size)["labels"]
+        data = {
+            **seg.inputs,
+            "labels": majority(truth, seg.voxel_segment, len(seg.ids)),
+            "counts": seg.counts.astype(np.int64),
+            "voxel_segment": seg.voxel_segment.astype(np.int64),
+            "voxel_truth": truth,
+            "voxel_fused": fused.astype(np.int64),
+        }
+        out.append((i + 1, data))
+    return out
+
+
+def save_scene(path: Path, data: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, format=np.array(FORMAT), version=np.array(VERSION), **data)
+    os.replace(tmp, path)
+
+
+def load_scene(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as z:
+            if str(z["format"]) != FORMAT or int(z["version"]) != VERSION:
+                raise ValueError("not a segments file of this version")
+            return {name: z[name] for name in z.files if name not in ("format", "version")}
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable semlaps segments file ({e})") from e
+
+
+def _one(spec: str, layout: str | None, config: MapperConfig, k: int, snapshots: int, out: Path) -> str:
+    dataset = open_dataset(spec, layout)
+    done = out / f"{dataset.name}.done"
+    if done.exists():
+        return f"{dataset.name}: done before"
+    written = []
+    for frames, data in scene_segments(dataset, config, k, snapshots):
+        save_scene(out / f"{dataset.name}-f{frames:05d}.npz", data)
+        written.append(f"{len(data['labels'])} after {frames} frames")
+    done.write_text("\n".join(written) + "\n")  # the scene is complete: skip it on a rerun
+    return f"{dataset.name}: segments " + ", ".join(written)
+
+
+def make_segments(
+    specs: Sequence[str],
+    out: Path,
+    config: MapperConfig,
+    k: int = 64,
+    jobs: int = 1,
+    layout: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    snapshots: int = 1,
+) -> None:
+    """Writes OUT/<scene>-f<frames>.npz (one per snapshot) and OUT/<scene>.done for
+    every dataset spec, `jobs` scenes at a time."""
+    out.mkdir(parents=True, exist_ok=True)
+    if jobs <= 1:
+        for spec in specs:
+            message = _one(spec, layout, config, k, snapshots, out)
+            if progress is not None:
+                progress(message)
+        return
+    # One onnxruntime thread per process: the processes share the cores.
+    config = config.updated({"threads": 1})
+    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_single_threaded) as pool:
+        n = len(specs)
+        for message in pool.map(_one, specs, [layout] * n, [config] * n, [k] * n, [snapshots] * n, [out] * n):
+            if progress is not None:
+                progress(message)
+
+
+def _single_threaded() -> None:
+    os.environ["RAYON_NUM_THREADS"] = "1"
