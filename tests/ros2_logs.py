@@ -53,6 +53,21 @@ POSE_STAMPED = _msgdef(
     QUATERNION,
 )
 
+POINT = "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z"
+ODOMETRY = _msgdef(
+    "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+    "geometry_msgs/TwistWithCovariance twist",
+    HEADER,
+    TIME,
+    "MSG: geometry_msgs/PoseWithCovariance\ngeometry_msgs/Pose pose\nfloat64[36] covariance",
+    "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+    POINT,
+    QUATERNION,
+    "MSG: geometry_msgs/TwistWithCovariance\ngeometry_msgs/Twist twist\nfloat64[36] covariance",
+    "MSG: geometry_msgs/Twist\ngeometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
+    VECTOR3,
+)
+
 T0 = 1_700_000_000_000_000_000  # ns
 
 
@@ -77,13 +92,14 @@ def write_ros2_log(
     depth_encoding: str = "16UC1",
     color_offset_ns: int = 3_000_000,
     row_padding: int = 0,
-    pose_topic: bool = False,
+    pose_topic: str | None = None,
     compression: str = "zstd",
     chunk_size: int = 1 << 20,
 ) -> list[int]:
     """Writes `sequence` (its frames, 30 Hz) to `path`; returns the depth stamps (ns).
     Poses go on /tf (world -> base_link, moving) and /tf_static (base_link -> camera
-    mount), or, with `pose_topic`, on /camera/pose as PoseStamped."""
+    mount), or, with `pose_topic` "pose" or "odometry", on /camera/pose as PoseStamped
+    or on /odom as Odometry."""
     from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
@@ -94,7 +110,11 @@ def write_ros2_log(
         image = w.register_msgdef("sensor_msgs/msg/Image", IMAGE)
         info = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
         tf = w.register_msgdef("tf2_msgs/msg/TFMessage", TF_MESSAGE)
-        pose_schema = w.register_msgdef("geometry_msgs/msg/PoseStamped", POSE_STAMPED) if pose_topic else None
+        pose_schema = None
+        if pose_topic == "pose":
+            pose_schema = w.register_msgdef("geometry_msgs/msg/PoseStamped", POSE_STAMPED)
+        elif pose_topic == "odometry":
+            pose_schema = w.register_msgdef("nav_msgs/msg/Odometry", ODOMETRY)
         cam = "camera_color_optical_frame"
         if not pose_topic:
             mount = {"header": {"stamp": _stamp(T0), "frame_id": "base_link"}, "child_frame_id": cam,
@@ -115,9 +135,15 @@ def write_ros2_log(
             }, log_time=ns, publish_time=ns)  # fmt: skip
             if pose_topic:
                 t = _transform(fr.pose)
-                w.write_message("/camera/pose", pose_schema, {"header": {"stamp": _stamp(ns), "frame_id": "map"},
-                                "pose": {"position": t["translation"], "orientation": t["rotation"]}},
-                                log_time=ns, publish_time=ns)  # fmt: skip
+                pose = {"position": t["translation"], "orientation": t["rotation"]}
+                header = {"stamp": _stamp(ns), "frame_id": "map"}
+                if pose_topic == "pose":
+                    w.write_message("/camera/pose", pose_schema, {"header": header, "pose": pose}, ns, ns)
+                else:
+                    zero, cov = {"x": 0.0, "y": 0.0, "z": 0.0}, [0.0] * 36
+                    odom = {"header": header, "child_frame_id": cam, "pose": {"pose": pose, "covariance": cov},
+                            "twist": {"twist": {"linear": zero, "angular": zero}, "covariance": cov}}  # fmt: skip
+                    w.write_message("/odom", pose_schema, odom, ns, ns)
             else:
                 base = fr.pose @ np.linalg.inv(MOUNT)
                 moving = {"header": {"stamp": _stamp(ns), "frame_id": "world"}, "child_frame_id": "base_link",

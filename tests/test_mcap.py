@@ -56,7 +56,8 @@ def test_a_ros2_log_reads_back_as_the_source_sequence(log, sequence):
     [
         {"color_encoding": "bgr8", "depth_encoding": "32FC1", "compression": "lz4"},
         {"color_encoding": "rgba8", "row_padding": 7, "compression": "none"},
-        {"pose_topic": True},
+        {"pose_topic": "pose"},
+        {"pose_topic": "odometry"},
     ],
 )
 def test_encodings_padding_compression_and_pose_topics(sequence, tmp_path, kw):

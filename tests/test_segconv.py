@@ -156,6 +156,9 @@ def test_onnx_export_matches_torch_for_any_number_of_segments(tmp_path):
     x["neighbours"] = x["neighbours"][:, :8]
     with pytest.raises(ValueError, match="K = 16"):
         rt(x)
+    empty = {k: v[:0] for k, v in x.items()}
+    with pytest.raises(ValueError, match="no segments"):
+        rt(empty)
 
 
 def _inputs(n: int, k: int, seed: int):

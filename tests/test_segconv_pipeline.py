@@ -123,3 +123,45 @@ def test_a_run_with_segconv_writes_refined_labels_and_eval_scores_them(tmp_path)
 
     labels = read_mesh(out / "latest" / "mesh.ply")["labels"]
     assert (labels == floor).mean() > 0.95
+
+
+def test_train_segconv_under_torchrun_with_two_processes(segments, tmp_path):
+    import json
+    import os
+
+    from semlaps.train.segconv import load_segconv
+
+    scenes = len(list(segments.glob("*.npz")))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "semlaps.cli"]
+    cmd += ["train-segconv", "--train", str(segments), "--out", str(tmp_path), "--k", "16", "--epochs", "1"]
+    r = subprocess.run([*cmd, "--batch-size", "2"], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    # One scene per process and step: the scenes are split between the two.
+    history = json.loads((tmp_path / "history.json").read_text())
+    assert history[0]["step"] == -(-scenes // 2)
+    model, k = load_segconv(tmp_path / "last.pt")
+    assert k == 16 and np.isfinite(history[0]["loss"])
+
+
+def test_make_segments_mesh_recipe_segments_the_ground_truth_mesh(tmp_path):
+    from semlaps import _core
+    from semlaps.classes import nyu40_to_scannet20
+    from semlaps.train.segments import load_scene
+
+    r = _cli("make-segments", SPEC.format(seed=3), "--out", str(tmp_path), "--recipe", "mesh", "--k", "16",
+             "--oracle-labels", "--key-every", "5")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = load_scene(tmp_path / "synthetic-0003-f00030.npz")
+    gt = _core.SyntheticScene(3).gt_mesh()
+    # One entry per ground-truth vertex; every segment labelled by its vertices' majority.
+    assert len(s["voxel_segment"]) == len(gt["vertices"])
+    np.testing.assert_array_equal(s["voxel_truth"], nyu40_to_scannet20(gt["labels"]))
+    votes = np.zeros((len(s["labels"]), 21), np.int64)
+    np.add.at(votes, (s["voxel_segment"], s["voxel_truth"]), 1)
+    votes[:, 0] = 0
+    np.testing.assert_array_equal(s["labels"], np.where(votes.max(1) > 0, votes.argmax(1), 0))
+    # Vertices the walk saw carry the fused (oracle) labels.
+    seen = s["voxel_fused"] > 0
+    assert 0.02 < seen.mean() < 0.9
+    assert (s["voxel_fused"][seen] == s["voxel_truth"][seen]).mean() > 0.8

@@ -31,7 +31,9 @@ def cmd_make_segments(args: argparse.Namespace) -> int:
                 bar.update(1)
                 bar.write(message)
 
-            make_segments(specs, Path(args.out), cfg, args.k, args.jobs, args.dataloader, done, args.snapshots)
+            make_segments(
+                specs, Path(args.out), cfg, args.k, args.jobs, args.dataloader, done, args.snapshots, args.recipe
+            )
     except (DatasetError, ModelError, ValueError, OSError) as e:
         raise CliError(str(e)) from e
     print(f"segments of {len(specs)} scene(s) in {args.out}")
@@ -105,6 +107,13 @@ def add_parsers(sub: Any) -> None:
         "--snapshots", type=int, default=4, help="save the map after 1/N, 2/N, ... of each sequence (default 4)"
     )
     p.add_argument("--dataloader", default=None, help="layout of the scenes (default: detected)")
+    p.add_argument(
+        "--recipe",
+        choices=("pipeline", "mesh"),
+        default="pipeline",
+        help="pipeline: the live map's QPOS segments (default); mesh: the paper's offline recipe, QPOS on the "
+        "ground-truth mesh with the fused probabilities moved to its vertices",
+    )
     add_config_arguments(p)
     p.set_defaults(func=cmd_make_segments)
 

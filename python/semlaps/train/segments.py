@@ -21,28 +21,41 @@ from .. import _core
 from ..classes import NUM_CLASSES, nyu40_to_scannet20
 from ..datasets import Dataset, DatasetError, open_dataset
 from ..pipeline import Mapper, MapperConfig
-from ..segments import map_segments
+from ..segments import map_segments, segconv_inputs
 
 FORMAT = "semlaps-segments"
 VERSION = 1
 
 
-def ground_truth(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and NYU40 labels of the scene's labelled mesh: the generator's for a
-    synthetic sequence, `*_vh_clean_2.labels.ply` in a ScanNet scene folder."""
+def ground_truth_mesh(dataset: Dataset) -> dict[str, np.ndarray]:
+    """The scene's labelled mesh (vertices, faces, colors, NYU40 labels): the
+    generator's for a synthetic sequence, `*_vh_clean_2.labels.ply` in a ScanNet folder."""
     scene = getattr(dataset, "scene", None)
     if scene is not None:
-        mesh = scene.gt_mesh()
-        return mesh["vertices"], mesh["labels"]
+        return scene.gt_mesh()
     root = getattr(dataset, "root", None)
     found = sorted(Path(root).glob("*_vh_clean_2.labels.ply")) if root is not None else []
     if not found:
         raise DatasetError(f"{dataset.name}: no ground-truth mesh (*_vh_clean_2.labels.ply) to label segments with")
+    from plyfile import PlyData
+
     from ..segmentation import read_mesh
 
     mesh = read_mesh(found[0])
     if "labels" not in mesh:
         raise DatasetError(f"{found[0]}: the mesh has no per-vertex 'label' property")
+    v = PlyData.read(str(found[0]))["vertex"]
+    names = {p.name for p in v.properties}
+    mesh["colors"] = (
+        np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
+        if {"red", "green", "blue"} <= names
+        else np.zeros((len(mesh["vertices"]), 3), np.uint8)
+    )
+    return mesh
+
+
+def ground_truth(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    mesh = ground_truth_mesh(dataset)
     return mesh["vertices"], mesh["labels"]
 
 
@@ -90,6 +103,31 @@ def scene_segments(
     return out
 
 
+def mesh_recipe_segments(dataset: Dataset, config: MapperConfig, k: int, radius: float = 0.05) -> dict[str, np.ndarray]:
+    """The paper's offline recipe: QPOS on the scene's ground-truth mesh, each vertex
+    taking the fused probabilities of the mapped scene (nearest voxel within `radius`).
+    The per-element arrays (`voxel_*`) then hold the mesh vertices."""
+    mesh = ground_truth_mesh(dataset)
+    mapper = Mapper(config.updated({"segconv": False, "qpos": False}))
+    for i in range(len(dataset)):
+        mapper.step(dataset[i])
+    vertices = np.ascontiguousarray(mesh["vertices"], np.float32)
+    faces = np.ascontiguousarray(mesh["faces"], np.int32)
+    segments = _core.qpos_mesh(vertices, faces, expected_size=config.segment_size)
+    fused = mapper.map.transfer_labels(vertices, radius=radius)
+    colors = np.ascontiguousarray(mesh["colors"], np.uint8)
+    table = _core.segment_table_mesh(vertices, faces, colors, segments, probs=fused["probs"], k=k)
+    truth = nyu40_to_scannet20(mesh["labels"]).astype(np.int64)
+    return {
+        **segconv_inputs(table),
+        "labels": majority(truth, segments.astype(np.int64), len(table["counts"])),
+        "counts": table["counts"].astype(np.int64),
+        "voxel_segment": segments.astype(np.int64),
+        "voxel_truth": truth,
+        "voxel_fused": fused["labels"].astype(np.int64),
+    }
+
+
 def save_scene(path: Path, data: dict[str, np.ndarray]) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez_compressed(tmp, format=np.array(FORMAT), version=np.array(VERSION), **data)
@@ -106,13 +144,17 @@ def load_scene(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: not a readable semlaps segments file ({e})") from e
 
 
-def _one(spec: str, layout: str | None, config: MapperConfig, k: int, snapshots: int, out: Path) -> str:
+def _one(spec: str, layout: str | None, config: MapperConfig, k: int, snapshots: int, out: Path, recipe: str) -> str:
     dataset = open_dataset(spec, layout)
     done = out / f"{dataset.name}.done"
     if done.exists():
         return f"{dataset.name}: done before"
     written = []
-    for frames, data in scene_segments(dataset, config, k, snapshots):
+    if recipe == "mesh":
+        scenes = [(len(dataset), mesh_recipe_segments(dataset, config, k))]
+    else:
+        scenes = scene_segments(dataset, config, k, snapshots)
+    for frames, data in scenes:
         save_scene(out / f"{dataset.name}-f{frames:05d}.npz", data)
         written.append(f"{len(data['labels'])} after {frames} frames")
     done.write_text("\n".join(written) + "\n")  # the scene is complete: skip it on a rerun
@@ -128,13 +170,17 @@ def make_segments(
     layout: str | None = None,
     progress: Callable[[str], None] | None = None,
     snapshots: int = 1,
+    recipe: str = "pipeline",
 ) -> None:
     """Writes OUT/<scene>-f<frames>.npz (one per snapshot) and OUT/<scene>.done for
-    every dataset spec, `jobs` scenes at a time."""
+    every dataset spec, `jobs` scenes at a time. `recipe` "pipeline" takes the live
+    map's segments; "mesh" QPOS on the ground-truth mesh (`mesh_recipe_segments`)."""
+    if recipe not in ("pipeline", "mesh"):
+        raise ValueError(f"recipe must be 'pipeline' or 'mesh', got {recipe!r}")
     out.mkdir(parents=True, exist_ok=True)
     if jobs <= 1:
         for spec in specs:
-            message = _one(spec, layout, config, k, snapshots, out)
+            message = _one(spec, layout, config, k, snapshots, out, recipe)
             if progress is not None:
                 progress(message)
         return
@@ -142,7 +188,8 @@ def make_segments(
     config = config.updated({"threads": 1})
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_single_threaded) as pool:
         n = len(specs)
-        for message in pool.map(_one, specs, [layout] * n, [config] * n, [k] * n, [snapshots] * n, [out] * n):
+        args = ([layout] * n, [config] * n, [k] * n, [snapshots] * n, [out] * n, [recipe] * n)
+        for message in pool.map(_one, specs, *args):
             if progress is not None:
                 progress(message)
 
