@@ -25,6 +25,7 @@ IMAGE = _msgdef(
     HEADER,
     TIME,
 )
+COMPRESSED_IMAGE = _msgdef("std_msgs/Header header\nstring format\nuint8[] data", HEADER, TIME)
 CAMERA_INFO = _msgdef(
     "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n"
     "float64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
@@ -108,6 +109,7 @@ def write_ros2_log(
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=chunk_size, compression=kinds[compression])
         image = w.register_msgdef("sensor_msgs/msg/Image", IMAGE)
+        packed = w.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED_IMAGE)
         info = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
         tf = w.register_msgdef("tf2_msgs/msg/TFMessage", TF_MESSAGE)
         pose_schema = None
@@ -149,20 +151,54 @@ def write_ros2_log(
                 moving = {"header": {"stamp": _stamp(ns), "frame_id": "world"}, "child_frame_id": "base_link",
                           "transform": _transform(base)}  # fmt: skip
                 w.write_message("/tf", tf, {"transforms": [moving]}, log_time=ns, publish_time=ns)
-            depth = _depth_bytes(fr.depth, depth_encoding)
-            bpp = 2 if depth_encoding == "16UC1" else 4
-            w.write_message("/camera/depth/image_rect_raw", image, {
-                "header": {"stamp": _stamp(ns), "frame_id": cam}, "height": h, "width": wd,
-                "encoding": depth_encoding, "is_bigendian": 0, "step": wd * bpp, "data": depth,
-            }, log_time=ns, publish_time=ns)  # fmt: skip
-            colour, step = _color_bytes(fr.color, color_encoding, row_padding)
+            header = {"stamp": _stamp(ns), "frame_id": cam}
+            if depth_encoding == "compressedDepth":
+                # image_transport's layout: a 12-byte quantisation header, then a 16-bit PNG (mm).
+                data = bytes(12) + _png(np.round(fr.depth * 1000.0).astype(np.uint16))
+                message = {"header": header, "format": "16UC1; compressedDepth png", "data": data}
+                w.write_message("/camera/depth/image_rect_raw/compressedDepth", packed, message, ns, ns)
+            else:
+                depth = _depth_bytes(fr.depth, depth_encoding)
+                bpp = 2 if depth_encoding == "16UC1" else 4
+                w.write_message("/camera/depth/image_rect_raw", image, {
+                    "header": header, "height": h, "width": wd,
+                    "encoding": depth_encoding, "is_bigendian": 0, "step": wd * bpp, "data": depth,
+                }, log_time=ns, publish_time=ns)  # fmt: skip
             cns = ns + color_offset_ns
-            w.write_message("/camera/color/image_raw", image, {
-                "header": {"stamp": _stamp(cns), "frame_id": cam}, "height": h, "width": wd,
-                "encoding": color_encoding, "is_bigendian": 0, "step": step, "data": colour,
-            }, log_time=cns, publish_time=cns)  # fmt: skip
+            cheader = {"stamp": _stamp(cns), "frame_id": cam}
+            if color_encoding in ("jpeg", "png"):
+                data = _png(fr.color) if color_encoding == "png" else _jpeg(fr.color)
+                fmt = f"rgb8; {color_encoding} compressed bgr8"
+                w.write_message("/camera/color/image_raw/compressed", packed,
+                                {"header": cheader, "format": fmt, "data": data}, cns, cns)  # fmt: skip
+            else:
+                colour, step = _color_bytes(fr.color, color_encoding, row_padding)
+                w.write_message("/camera/color/image_raw", image, {
+                    "header": cheader, "height": h, "width": wd,
+                    "encoding": color_encoding, "is_bigendian": 0, "step": step, "data": colour,
+                }, log_time=cns, publish_time=cns)  # fmt: skip
         w.finish()
     return stamps
+
+
+def _png(pixels: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(pixels).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
 
 
 def _depth_bytes(depth: np.ndarray, encoding: str) -> bytes:

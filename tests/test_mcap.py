@@ -66,6 +66,28 @@ def test_encodings_padding_compression_and_pose_topics(sequence, tmp_path, kw):
     _same_frames(McapDataset(path), sequence, pose_tol=1e-6)
 
 
+def test_compressed_colour_and_depth(sequence, tmp_path):
+    import io
+
+    from PIL import Image
+    from ros2_logs import _jpeg
+
+    path = tmp_path / "png.mcap"
+    write_ros2_log(path, sequence, color_encoding="png", depth_encoding="compressedDepth")
+    ds = McapDataset(path)
+    assert ds.log.color_topic.endswith("/compressed") and ds.log.depth_topic.endswith("/compressedDepth")
+    _same_frames(ds, sequence)  # PNG is lossless: bit-exact
+    path = tmp_path / "jpeg.mcap"
+    write_ros2_log(path, sequence, color_encoding="jpeg")
+    ds = McapDataset(path)
+    for i in (0, 5):
+        # JPEG is lossy: the frame is what another decoder (Pillow's libjpeg) makes of it.
+        ours = ds[i].color.astype(int)
+        theirs = np.asarray(Image.open(io.BytesIO(_jpeg(sequence[i].color))).convert("RGB")).astype(int)
+        assert np.abs(ours - theirs).max() <= 4 and np.abs(ours - theirs).mean() < 0.5
+        np.testing.assert_array_equal(ds[i].depth, sequence[i].depth)
+
+
 def test_a_rosbag2_folder_is_detected(log, tmp_path):
     folder = tmp_path / "bag"
     folder.mkdir()

@@ -4,9 +4,11 @@
 //! chunk); a log cut off by a crash yields what came before the cut, with a warning.
 //!
 //! - [`cdr`]: the CDR decoder; [`ros`]: the ROS 2 messages; [`tf`]: the transform tree;
+//! - [`compressed`]: JPEG / PNG colour and `compressedDepth` PNG depth;
 //! - this module: topic choice, pairing, and decoding frames.
 
 pub mod cdr;
+pub mod compressed;
 pub mod ros;
 pub mod tf;
 
@@ -55,13 +57,14 @@ struct Planned {
 struct ImageMeta {
     stamp: i64,
     frame_id: String,
-    encoding: String,
+    /// 0 for compressed images (known once decoded).
     width: u32,
     height: u32,
+    is_depth: bool,
+    compressed: bool,
 }
 
-const COLOR_ENCODINGS: [&str; 5] = ["rgb8", "bgr8", "rgba8", "bgra8", "mono8"];
-const DEPTH_ENCODINGS: [&str; 2] = ["16UC1", "32FC1"];
+const DEPTH_ENCODINGS: [&str; 3] = ["16UC1", "32FC1", "mono16"];
 
 fn open(path: &Path) -> Result<mcap::io::MessageReader<BufReader<File>>> {
     let io = |source| Error::Io { path: path.to_path_buf(), source };
@@ -84,6 +87,8 @@ pub struct RgbdLog {
     pub path: PathBuf,
     pub color_topic: String,
     pub depth_topic: String,
+    color_compressed: bool,
+    depth_compressed: bool,
     pub info: ros::CameraInfo,
     /// Problems that did not stop reading (a truncated file, frames without a pose).
     pub warnings: Vec<String>,
@@ -126,9 +131,20 @@ impl RgbdLog {
                 images.entry(topic.clone()).or_default().push(ImageMeta {
                     stamp: im.header.stamp,
                     frame_id: im.header.frame_id,
-                    encoding: im.encoding,
+                    is_depth: DEPTH_ENCODINGS.contains(&im.encoding.as_str()),
                     width: im.width,
                     height: im.height,
+                    compressed: false,
+                });
+            } else if ros::type_is(&schema, "sensor_msgs", "CompressedImage") {
+                let im = ros::compressed_image(&m.data).map_err(err)?;
+                images.entry(topic.clone()).or_default().push(ImageMeta {
+                    stamp: im.header.stamp,
+                    frame_id: im.header.frame_id,
+                    is_depth: compressed::is_depth(&im.format),
+                    width: 0,
+                    height: 0,
+                    compressed: true,
                 });
             } else if ros::type_is(&schema, "sensor_msgs", "CameraInfo") {
                 let info = ros::camera_info(&m.data).map_err(err)?;
@@ -175,11 +191,9 @@ impl RgbdLog {
                 ))),
             }
         };
-        let encoded = |t: &str, set: &[&str]| images.get(t).is_some_and(|v| set.contains(&v[0].encoding.as_str()));
-        let color_topic =
-            choose(&options.color_topic, "colour image", "--color-topic", &|t| encoded(t, &COLOR_ENCODINGS))?;
-        let depth_topic =
-            choose(&options.depth_topic, "depth image", "--depth-topic", &|t| encoded(t, &DEPTH_ENCODINGS))?;
+        let kind = |t: &str, depth: bool| images.get(t).is_some_and(|v| v[0].is_depth == depth);
+        let color_topic = choose(&options.color_topic, "colour image", "--color-topic", &|t| kind(t, false))?;
+        let depth_topic = choose(&options.depth_topic, "depth image", "--depth-topic", &|t| kind(t, true))?;
         let (colors, depths) = match (images.get(&color_topic), images.get(&depth_topic)) {
             (Some(c), Some(d)) => (c, d),
             _ => return Err(Error::invalid(format!("{}: the colour and depth topics must be images", path.display()))),
@@ -197,7 +211,8 @@ impl RgbdLog {
             })?;
         let info = infos[&info_topic].clone();
         let (w, h) = (depths[0].width, depths[0].height);
-        if (colors[0].width, colors[0].height) != (w, h) {
+        let sized = !colors[0].compressed && !depths[0].compressed; // else checked per frame
+        if sized && (colors[0].width, colors[0].height) != (w, h) {
             return Err(Error::invalid(format!(
                 "{}: colour is {}x{} but depth is {w}x{h}: semlaps needs depth registered to colour",
                 path.display(),
@@ -205,7 +220,7 @@ impl RgbdLog {
                 colors[0].height
             )));
         }
-        if (info.width, info.height) != (w, h) && info.width != 0 {
+        if !depths[0].compressed && (info.width, info.height) != (w, h) && info.width != 0 {
             return Err(Error::invalid(format!(
                 "{}: {info_topic} describes {}x{} images, the depth images are {w}x{h}",
                 path.display(),
@@ -271,7 +286,18 @@ impl RgbdLog {
                 pose_at(depths[0].stamp).err().unwrap_or_else(|| "no colour image pairs with a depth image".into());
             return Err(Error::invalid(format!("{}: no usable frame ({why})", path.display())));
         }
-        Ok(RgbdLog { path: path.to_path_buf(), color_topic, depth_topic, info, warnings, plan, cursor: None })
+        let (color_compressed, depth_compressed) = (colors[0].compressed, depths[0].compressed);
+        Ok(RgbdLog {
+            path: path.to_path_buf(),
+            color_topic,
+            depth_topic,
+            color_compressed,
+            depth_compressed,
+            info,
+            warnings,
+            plan,
+            cursor: None,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -334,15 +360,25 @@ impl RgbdLog {
             let needed = |f: &dyn Fn(&Planned) -> usize| self.plan[cursor.next..].iter().any(|p| f(p) == seq);
             let err = |e: String| bad(&self.path, topic, m.log_time, e);
             if topic == &self.color_topic && needed(&|p| p.color) {
-                let im = ros::image(&m.data).map_err(|e| err(e.0))?;
-                cursor
-                    .pending_color
-                    .insert(seq, (decode_color(&im).map_err(err)?, im.width as usize, im.height as usize));
+                let decoded = if self.color_compressed {
+                    let im = ros::compressed_image(&m.data).map_err(|e| err(e.0))?;
+                    let (w, h, rgb) = compressed::decode_color(&im).map_err(err)?;
+                    (rgb, w, h)
+                } else {
+                    let im = ros::image(&m.data).map_err(|e| err(e.0))?;
+                    (decode_color(&im).map_err(err)?, im.width as usize, im.height as usize)
+                };
+                cursor.pending_color.insert(seq, decoded);
             } else if topic == &self.depth_topic && needed(&|p| p.depth) {
-                let im = ros::image(&m.data).map_err(|e| err(e.0))?;
-                cursor
-                    .pending_depth
-                    .insert(seq, (decode_depth(&im).map_err(err)?, im.width as usize, im.height as usize));
+                let decoded = if self.depth_compressed {
+                    let im = ros::compressed_image(&m.data).map_err(|e| err(e.0))?;
+                    let (w, h, depth) = compressed::decode_depth(&im).map_err(err)?;
+                    (depth, w, h)
+                } else {
+                    let im = ros::image(&m.data).map_err(|e| err(e.0))?;
+                    (decode_depth(&im).map_err(err)?, im.width as usize, im.height as usize)
+                };
+                cursor.pending_depth.insert(seq, decoded);
             }
         }
     }

@@ -42,6 +42,22 @@ pub fn image(message: &[u8]) -> CdrResult<Image<'_>> {
     Ok(Image { header, height, width, encoding, is_bigendian, step, data })
 }
 
+/// sensor_msgs/msg/CompressedImage: `format` is e.g. "jpeg", "png",
+/// "bgr8; jpeg compressed bgr8" or "16UC1; compressedDepth png".
+#[derive(Clone, Debug)]
+pub struct CompressedImage<'a> {
+    pub header: Header,
+    pub format: String,
+    pub data: &'a [u8],
+}
+
+pub fn compressed_image(message: &[u8]) -> CdrResult<CompressedImage<'_>> {
+    let mut r = CdrReader::new(message)?;
+    let header = header(&mut r)?;
+    let format = r.string("format")?;
+    Ok(CompressedImage { header, format, data: r.bytes("data")? })
+}
+
 /// sensor_msgs/msg/CameraInfo (the fields a pinhole camera needs).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraInfo {
