@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
-from ros2_logs import write_ros2_log  # noqa: E402
+from mcap_logs import write_ros2_log  # noqa: E402
 
 from semlaps.datasets import McapDataset  # noqa: E402
 from semlaps.synthetic import SyntheticSequence  # noqa: E402

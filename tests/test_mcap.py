@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("mcap_ros2", reason="writing test logs needs mcap-ros2-support (test extra)")
 
-from ros2_logs import write_ros2_log  # noqa: E402
+from mcap_logs import write_ros2_log  # noqa: E402
 
 from semlaps.datasets import DatasetError, McapDataset, open_dataset  # noqa: E402
 from semlaps.synthetic import SyntheticSequence  # noqa: E402
@@ -69,8 +69,8 @@ def test_encodings_padding_compression_and_pose_topics(sequence, tmp_path, kw):
 def test_compressed_colour_and_depth(sequence, tmp_path):
     import io
 
+    from mcap_logs import _jpeg
     from PIL import Image
-    from ros2_logs import _jpeg
 
     path = tmp_path / "png.mcap"
     write_ros2_log(path, sequence, color_encoding="png", depth_encoding="compressedDepth")
@@ -86,6 +86,16 @@ def test_compressed_colour_and_depth(sequence, tmp_path):
         theirs = np.asarray(Image.open(io.BytesIO(_jpeg(sequence[i].color))).convert("RGB")).astype(int)
         assert np.abs(ours - theirs).max() <= 4 and np.abs(ours - theirs).mean() < 0.5
         np.testing.assert_array_equal(ds[i].depth, sequence[i].depth)
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_a_foxglove_protobuf_log_reads_back_as_the_source_sequence(sequence, tmp_path, compressed):
+    pytest.importorskip("foxglove_schemas_protobuf", reason="needs foxglove-schemas-protobuf (test extra)")
+    from mcap_logs import write_foxglove_log
+
+    path = tmp_path / "foxglove.mcap"
+    write_foxglove_log(path, sequence, compressed)
+    _same_frames(McapDataset(path), sequence)
 
 
 def test_a_rosbag2_folder_is_detected(log, tmp_path):
@@ -119,7 +129,7 @@ def test_corrupted_and_wrong_logs_give_clear_errors(log, tmp_path):
     with pytest.raises(DatasetError, match="unsupported colour encoding 16UC1"):
         McapDataset(log, color_topic="/camera/depth/image_rect_raw")[0]
     # A well-formed log whose depth message is malformed CDR: named by topic and time.
-    from ros2_logs import T0, write_raw_messages
+    from mcap_logs import T0, write_raw_messages
 
     bad = tmp_path / "bad-cdr.mcap"
     write_raw_messages(bad, [("/camera/depth/image_raw", "sensor_msgs/msg/Image", b"\x00\x01\x00\x00\x05")])

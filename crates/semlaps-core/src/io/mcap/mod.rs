@@ -5,10 +5,12 @@
 //!
 //! - [`cdr`]: the CDR decoder; [`ros`]: the ROS 2 messages; [`tf`]: the transform tree;
 //! - [`compressed`]: JPEG / PNG colour and `compressedDepth` PNG depth;
+//! - [`foxglove`]: the Foxglove protobuf schemas, decoded into the same types;
 //! - this module: topic choice, pairing, and decoding frames.
 
 pub mod cdr;
 pub mod compressed;
+pub mod foxglove;
 pub mod ros;
 pub mod tf;
 
@@ -61,7 +63,52 @@ struct ImageMeta {
     width: u32,
     height: u32,
     is_depth: bool,
+    source: Source,
+}
+
+/// How a topic's images are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Source {
     compressed: bool,
+    protobuf: bool,
+}
+
+impl Source {
+    fn raw<'a>(&self, data: &'a [u8]) -> cdr::CdrResult<ros::Image<'a>> {
+        if self.protobuf {
+            foxglove::raw_image(data)
+        } else {
+            ros::image(data)
+        }
+    }
+
+    fn packed<'a>(&self, data: &'a [u8]) -> cdr::CdrResult<ros::CompressedImage<'a>> {
+        if self.protobuf {
+            foxglove::compressed_image(data)
+        } else {
+            ros::compressed_image(data)
+        }
+    }
+
+    fn color(&self, data: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
+        if self.compressed {
+            let (w, h, rgb) = compressed::decode_color(&self.packed(data).map_err(|e| e.0)?)?;
+            Ok((rgb, w, h))
+        } else {
+            let im = self.raw(data).map_err(|e| e.0)?;
+            Ok((decode_color(&im)?, im.width as usize, im.height as usize))
+        }
+    }
+
+    fn depth(&self, data: &[u8]) -> std::result::Result<(Vec<f32>, usize, usize), String> {
+        if self.compressed {
+            let (w, h, depth) = compressed::decode_depth(&self.packed(data).map_err(|e| e.0)?)?;
+            Ok((depth, w, h))
+        } else {
+            let im = self.raw(data).map_err(|e| e.0)?;
+            Ok((decode_depth(&im)?, im.width as usize, im.height as usize))
+        }
+    }
 }
 
 const DEPTH_ENCODINGS: [&str; 3] = ["16UC1", "32FC1", "mono16"];
@@ -87,8 +134,8 @@ pub struct RgbdLog {
     pub path: PathBuf,
     pub color_topic: String,
     pub depth_topic: String,
-    color_compressed: bool,
-    depth_compressed: bool,
+    color_source: Source,
+    depth_source: Source,
     pub info: ros::CameraInfo,
     /// Problems that did not stop reading (a truncated file, frames without a pose).
     pub warnings: Vec<String>,
@@ -126,26 +173,47 @@ impl RgbdLog {
             let schema = m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
             schemas.entry(topic.clone()).or_insert_with(|| schema.clone());
             let err = |e: cdr::CdrError| bad(path, &topic, m.log_time, e);
-            if ros::type_is(&schema, "sensor_msgs", "Image") {
-                let im = ros::image(&m.data).map_err(err)?;
-                images.entry(topic.clone()).or_default().push(ImageMeta {
-                    stamp: im.header.stamp,
-                    frame_id: im.header.frame_id,
-                    is_depth: DEPTH_ENCODINGS.contains(&im.encoding.as_str()),
-                    width: im.width,
-                    height: im.height,
-                    compressed: false,
-                });
+            let image_source = if ros::type_is(&schema, "sensor_msgs", "Image") {
+                Some(Source { compressed: false, protobuf: false })
             } else if ros::type_is(&schema, "sensor_msgs", "CompressedImage") {
-                let im = ros::compressed_image(&m.data).map_err(err)?;
-                images.entry(topic.clone()).or_default().push(ImageMeta {
-                    stamp: im.header.stamp,
-                    frame_id: im.header.frame_id,
-                    is_depth: compressed::is_depth(&im.format),
-                    width: 0,
-                    height: 0,
-                    compressed: true,
-                });
+                Some(Source { compressed: true, protobuf: false })
+            } else if schema == "foxglove.RawImage" {
+                Some(Source { compressed: false, protobuf: true })
+            } else if schema == "foxglove.CompressedImage" {
+                Some(Source { compressed: true, protobuf: true })
+            } else {
+                None
+            };
+            if let Some(source) = image_source {
+                let meta = if source.compressed {
+                    let im = source.packed(&m.data).map_err(err)?;
+                    let is_depth = compressed::is_depth(&im.format);
+                    ImageMeta {
+                        stamp: im.header.stamp,
+                        frame_id: im.header.frame_id,
+                        width: 0,
+                        height: 0,
+                        is_depth,
+                        source,
+                    }
+                } else {
+                    let im = source.raw(&m.data).map_err(err)?;
+                    let is_depth = DEPTH_ENCODINGS.contains(&im.encoding.as_str());
+                    let (width, height) = (im.width, im.height);
+                    ImageMeta { stamp: im.header.stamp, frame_id: im.header.frame_id, width, height, is_depth, source }
+                };
+                images.entry(topic.clone()).or_default().push(meta);
+            } else if schema == "foxglove.CameraCalibration" {
+                infos.entry(topic.clone()).or_insert(foxglove::camera_calibration(&m.data).map_err(err)?);
+            } else if schema == "foxglove.FrameTransform" || schema == "foxglove.FrameTransforms" {
+                let ts = if schema.ends_with('s') {
+                    foxglove::frame_transforms(&m.data).map_err(err)?
+                } else {
+                    vec![foxglove::frame_transform(&m.data).map_err(err)?]
+                };
+                for t in ts {
+                    tree.add(&t, topic.ends_with("tf_static"));
+                }
             } else if ros::type_is(&schema, "sensor_msgs", "CameraInfo") {
                 let info = ros::camera_info(&m.data).map_err(err)?;
                 infos.entry(topic.clone()).or_insert(info);
@@ -211,7 +279,7 @@ impl RgbdLog {
             })?;
         let info = infos[&info_topic].clone();
         let (w, h) = (depths[0].width, depths[0].height);
-        let sized = !colors[0].compressed && !depths[0].compressed; // else checked per frame
+        let sized = !colors[0].source.compressed && !depths[0].source.compressed; // else checked per frame
         if sized && (colors[0].width, colors[0].height) != (w, h) {
             return Err(Error::invalid(format!(
                 "{}: colour is {}x{} but depth is {w}x{h}: semlaps needs depth registered to colour",
@@ -220,7 +288,7 @@ impl RgbdLog {
                 colors[0].height
             )));
         }
-        if !depths[0].compressed && (info.width, info.height) != (w, h) && info.width != 0 {
+        if !depths[0].source.compressed && (info.width, info.height) != (w, h) && info.width != 0 {
             return Err(Error::invalid(format!(
                 "{}: {info_topic} describes {}x{} images, the depth images are {w}x{h}",
                 path.display(),
@@ -286,13 +354,13 @@ impl RgbdLog {
                 pose_at(depths[0].stamp).err().unwrap_or_else(|| "no colour image pairs with a depth image".into());
             return Err(Error::invalid(format!("{}: no usable frame ({why})", path.display())));
         }
-        let (color_compressed, depth_compressed) = (colors[0].compressed, depths[0].compressed);
+        let (color_source, depth_source) = (colors[0].source, depths[0].source);
         Ok(RgbdLog {
             path: path.to_path_buf(),
             color_topic,
             depth_topic,
-            color_compressed,
-            depth_compressed,
+            color_source,
+            depth_source,
             info,
             warnings,
             plan,
@@ -360,25 +428,9 @@ impl RgbdLog {
             let needed = |f: &dyn Fn(&Planned) -> usize| self.plan[cursor.next..].iter().any(|p| f(p) == seq);
             let err = |e: String| bad(&self.path, topic, m.log_time, e);
             if topic == &self.color_topic && needed(&|p| p.color) {
-                let decoded = if self.color_compressed {
-                    let im = ros::compressed_image(&m.data).map_err(|e| err(e.0))?;
-                    let (w, h, rgb) = compressed::decode_color(&im).map_err(err)?;
-                    (rgb, w, h)
-                } else {
-                    let im = ros::image(&m.data).map_err(|e| err(e.0))?;
-                    (decode_color(&im).map_err(err)?, im.width as usize, im.height as usize)
-                };
-                cursor.pending_color.insert(seq, decoded);
+                cursor.pending_color.insert(seq, self.color_source.color(&m.data).map_err(err)?);
             } else if topic == &self.depth_topic && needed(&|p| p.depth) {
-                let decoded = if self.depth_compressed {
-                    let im = ros::compressed_image(&m.data).map_err(|e| err(e.0))?;
-                    let (w, h, depth) = compressed::decode_depth(&im).map_err(err)?;
-                    (depth, w, h)
-                } else {
-                    let im = ros::image(&m.data).map_err(|e| err(e.0))?;
-                    (decode_depth(&im).map_err(err)?, im.width as usize, im.height as usize)
-                };
-                cursor.pending_depth.insert(seq, decoded);
+                cursor.pending_depth.insert(seq, self.depth_source.depth(&m.data).map_err(err)?);
             }
         }
     }

@@ -53,6 +53,9 @@ impl TransformTree {
             return Some(Ok((parent, *iso)));
         }
         let (parent, samples) = self.timed.get(child)?;
+        if samples.len() == 1 {
+            return Some(Ok((parent, samples[0].1))); // sent once: a fixed mount
+        }
         let i = samples.partition_point(|s| s.0 <= time);
         let at = |j: usize| Ok((parent.as_str(), samples[j].1));
         Some(if i == 0 {

@@ -1,6 +1,7 @@
-"""Writing ROS 2 MCAP logs for the tests, with the `mcap` and `mcap-ros2-support` writers:
-a synthetic sequence as colour and depth images, camera info, and /tf with a moving base
-and a static camera mount. The message definitions are the standard ROS 2 ones."""
+"""Writing MCAP logs for the tests: a synthetic sequence as colour and depth images,
+camera info, and transforms with a moving base and a fixed camera mount, as ROS 2
+messages (`mcap-ros2-support`; the message definitions are the standard ROS 2 ones) or
+as Foxglove protobuf messages (`mcap-protobuf-support`, `foxglove-schemas-protobuf`)."""
 
 from __future__ import annotations
 
@@ -234,4 +235,49 @@ def write_raw_messages(path: Path, messages: list[tuple[str, str, bytes]]) -> No
                 schema = w.register_schema(kind, "ros2msg", definitions[kind].encode())
                 channels[topic] = w.register_channel(topic, "cdr", schema)
             w.add_message(channels[topic], log_time=T0 + i, data=payload, publish_time=T0 + i)
+        w.finish()
+
+
+def write_foxglove_log(path: Path, sequence, compressed: bool = False) -> None:
+    """`sequence` as foxglove.RawImage (rgb8, 16UC1) or foxglove.CompressedImage (png)
+    colour and depth, foxglove.CameraCalibration, and foxglove.FrameTransform on /tf:
+    world -> base_link per frame, base_link -> the camera once."""
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from google.protobuf.timestamp_pb2 import Timestamp
+    from mcap_protobuf.writer import Writer
+
+    def stamp(ns: int) -> Timestamp:
+        return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+    def transform(parent: str, child: str, m: np.ndarray, ns: int) -> FrameTransform:
+        t = _transform(m)
+        return FrameTransform(timestamp=stamp(ns), parent_frame_id=parent, child_frame_id=child,
+                              translation=t["translation"], rotation=t["rotation"])  # fmt: skip
+
+    cam = "camera"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.write_message("/tf", transform("base_link", cam, MOUNT, T0), T0, T0)
+        for i in range(len(sequence)):
+            fr = sequence[i]
+            ns = T0 + round(i * 1e9 / 30)
+            h, wd = fr.depth.shape
+            k = fr.intrinsics.ravel().tolist()
+            w.write_message("/camera/calibration", CameraCalibration(timestamp=stamp(ns), frame_id=cam, width=wd,
+                            height=h, distortion_model="plumb_bob", D=[0.0] * 5, K=k), ns, ns)  # fmt: skip
+            w.write_message("/tf", transform("world", "base_link", fr.pose @ np.linalg.inv(MOUNT), ns), ns, ns)
+            mm = np.round(fr.depth * 1000.0).astype(np.uint16)
+            if compressed:
+                w.write_message("/camera/depth", CompressedImage(timestamp=stamp(ns), frame_id=cam,
+                                format="16UC1; compressedDepth png", data=bytes(12) + _png(mm)), ns, ns)  # fmt: skip
+                w.write_message("/camera/color", CompressedImage(timestamp=stamp(ns), frame_id=cam, format="png",
+                                data=_png(fr.color)), ns, ns)  # fmt: skip
+            else:
+                w.write_message("/camera/depth", RawImage(timestamp=stamp(ns), frame_id=cam, width=wd, height=h,
+                                encoding="16UC1", step=2 * wd, data=mm.astype("<u2").tobytes()), ns, ns)  # fmt: skip
+                w.write_message("/camera/color", RawImage(timestamp=stamp(ns), frame_id=cam, width=wd, height=h,
+                                encoding="rgb8", step=3 * wd, data=fr.color.tobytes()), ns, ns)  # fmt: skip
         w.finish()
