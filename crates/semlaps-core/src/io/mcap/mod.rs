@@ -451,7 +451,8 @@ fn interpolate(samples: &[ros::Transform], stamp: i64, slack: i64) -> std::resul
 
 fn rows<'a>(im: &ros::Image<'a>, bytes_per_pixel: usize) -> std::result::Result<Vec<&'a [u8]>, String> {
     let (w, h, step) = (im.width as usize, im.height as usize, im.step as usize);
-    if step < w * bytes_per_pixel || im.data.len() < step * h.saturating_sub(1) + w * bytes_per_pixel {
+    let needed = step.saturating_mul(h.saturating_sub(1)).saturating_add(w.saturating_mul(bytes_per_pixel));
+    if step < w.saturating_mul(bytes_per_pixel) || im.data.len() < needed || (h > 0 && w == 0) {
         return Err(format!(
             "{}x{} {} image with step {step} needs more than its {} bytes",
             w,
@@ -473,8 +474,9 @@ pub fn decode_color(im: &ros::Image) -> std::result::Result<Vec<u8>, String> {
         "mono8" => (1, [0, 0, 0]),
         e => return Err(format!("unsupported colour encoding {e}")),
     };
+    let rows = rows(im, bpp)?; // checks the size first: the header may lie
     let mut out = Vec::with_capacity(im.width as usize * im.height as usize * 3);
-    for row in rows(im, bpp)? {
+    for row in rows {
         if bpp == 3 && order == [0, 1, 2] {
             out.extend_from_slice(row); // rgb8: rows as they are
         } else {
@@ -489,7 +491,7 @@ pub fn decode_color(im: &ros::Image) -> std::result::Result<Vec<u8>, String> {
 /// Depth in metres (0 = invalid) from a 16UC1 (millimetres) or 32FC1 (metres) image.
 pub fn decode_depth(im: &ros::Image) -> std::result::Result<Vec<f32>, String> {
     let big = im.is_bigendian;
-    let mut out = Vec::with_capacity(im.width as usize * im.height as usize);
+    let mut out = Vec::new();
     match im.encoding.as_str() {
         "16UC1" | "mono16" => {
             for row in rows(im, 2)? {
