@@ -70,6 +70,18 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_sens(args: argparse.Namespace) -> int:
+    from .sens_export import export_sens
+
+    try:
+        with tqdm(desc="export-sens", unit="frame") as bar:
+            total = export_sens(args.sens, args.out, args.every, args.resize_color, progress=bar.update)
+    except (ValueError, OSError) as e:
+        raise CliError(str(e)) from e
+    print(f"wrote {total} frames to {args.out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .cli_run import timing_table
     from .pipeline import Mapper, MapperConfig, run
@@ -155,9 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="generate the built-in demo scene and map it",
         description="Generates a synthetic room (seed 0), renders a short walk through it and runs the "
         "pipeline on it: depth integration, the shipped LPN (onnxruntime, CPU) on key-frames, Bayesian "
-        "fusion and incremental QPOS; writes the run folder (labelled mesh, map, segments, timing) and "
-        "the frames, prints the timing table and scores the map against the ground-truth mesh. "
-        "(SegConvNet refinement is not part of the pipeline yet.)",
+        "fusion, incremental QPOS and SegConvNet; writes the run folder (labelled mesh and its picture, "
+        "map, segments, timing) and the frames, prints the timing table and scores the map against the "
+        "ground-truth mesh, after fusion alone and after SegConvNet.",
     )
     _add_synth_args(p, frames=60, width=320, height=240)
     p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
@@ -195,6 +207,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
     p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
     p.set_defaults(func=cmd_oseg)
+
+    p = sub.add_parser(
+        "export-sens",
+        help="write a ScanNet .sens file out in ScanNet's export layout",
+        description="Decodes a .sens sensor stream and writes color/{i}.jpg, depth/{i}.png (uint16, the file's "
+        "depth units), pose/{i}.txt and intrinsic/*.txt, which `semlaps run` and the ScanNet reader read. "
+        "(`semlaps run FILE.sens` also reads the .sens file directly.)",
+    )
+    p.add_argument("sens", help="the .sens file")
+    p.add_argument("out", help="output folder")
+    p.add_argument("--every", type=int, default=1, help="write every N-th frame (default 1)")
+    p.add_argument("--resize-color", action="store_true", help="resize colour to the depth size")
+    p.set_defaults(func=cmd_export_sens)
     add_run_parsers(sub)
     add_lpn_parsers(sub)
     add_segconv_parsers(sub)

@@ -18,6 +18,7 @@ use semlaps_core::Error;
 mod map;
 mod mcap;
 mod segment;
+mod sens;
 
 pub(crate) fn to_py_err(e: Error) -> PyErr {
     match e {
@@ -291,5 +292,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     m.add_class::<mcap::McapRgbd>()?;
+    m.add_class::<sens::SensFile>()?;
     Ok(())
 }

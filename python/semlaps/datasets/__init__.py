@@ -9,12 +9,14 @@ from .base import Dataset, DatasetError, Frame, iterate
 from .folder import FolderDataset
 from .mcap import McapDataset
 from .scannet import ScanNetDataset
+from .sens import SensDataset
 from .tum import TUMDataset
 
 # Name -> (reader, what the layout looks like on disk), in detection order.
 LAYOUTS = {
     "tum": (TUMDataset, "rgb.txt + depth.txt + groundtruth.txt (TUM RGB-D)"),
     "scannet": (ScanNetDataset, "color/ depth/ pose/ intrinsic/ (ScanNet export)"),
+    "sens": (SensDataset, "a ScanNet .sens sensor stream"),
     "folder": (FolderDataset, "images/ depth/ poses.txt K.txt"),
     "mcap": (McapDataset, "a .mcap log, or a rosbag2 folder with one (ROS 2 images, camera info, /tf)"),
     "synthetic": (None, "'synthetic:seed=N,frames=N,...' (generated, no files)"),
@@ -61,6 +63,7 @@ __all__ = [
     "Frame",
     "LAYOUTS",
     "ScanNetDataset",
+    "SensDataset",
     "TUMDataset",
     "detect_layout",
     "iterate",
