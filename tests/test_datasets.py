@@ -43,6 +43,29 @@ def test_scannet_layout_reads_back_what_the_generator_wrote(scannet_dir):
     assert (ds[0].labels > 0).mean() > 0.9
 
 
+def test_scannet_raw_label_ids_map_through_the_label_tsv(scannet_dir, tmp_path):
+    src, seq = scannet_dir
+    root = tmp_path / "scans" / "scene0005_00"
+    shutil.copytree(src, root)
+    # ScanNet's label-filt/ holds raw category ids; here raw id = 1000 + NYU40 id.
+    (root / "label-filt").mkdir()
+    for f in sorted((root / "label-nyu40").iterdir()):
+        nyu = np.asarray(Image.open(f)).astype(np.uint16)
+        Image.fromarray((nyu + 1000).astype(np.uint16)).save(root / "label-filt" / f.name)
+    shutil.rmtree(root / "label-nyu40")
+    with pytest.raises(DatasetError, match="give the label map"):
+        ScanNetDataset(root)
+    rows = ["id\traw_category\tcategory\tcount\tnyu40id"] + [f"{1000 + n}\tthing{n}\tthing\t1\t{n}" for n in range(41)]
+    tsv = tmp_path / "scannetv2-labels.combined.tsv"  # two folders above the scene, as ScanNet has it
+    tsv.write_text("\n".join(rows) + "\n")
+    ds = ScanNetDataset(root)
+    for i in range(len(seq)):
+        np.testing.assert_array_equal(ds[i].labels, seq[i].labels)
+    tsv.write_text("id\tname\n1\tx\n")
+    with pytest.raises(DatasetError, match="needs tab-separated columns 'id' and 'nyu40id'"):
+        ScanNetDataset(root, label_map=tsv)
+
+
 def test_scannet_frames_sort_numerically_and_skip_invalid_poses(scannet_dir, tmp_path):
     src, _ = scannet_dir
     root = tmp_path / "scene"

@@ -2,6 +2,8 @@
 
     color/{i}.jpg  depth/{i}.png (uint16 mm)  pose/{i}.txt (4x4 camera-to-world)
     intrinsic/intrinsic_depth.txt  [label-nyu40/{i}.png (NYU40 ids)]
+    [label-filt/{i}.png (ScanNet's raw category ids, mapped to NYU40 through
+     scannetv2-labels.combined.tsv: given, or found in the scene folder or above it)]
 
 Frame numbers are not zero-padded and are sorted numerically. Frames whose pose holds
 inf/NaN (ScanNet marks lost tracking that way) are skipped with one warning.
@@ -29,6 +31,7 @@ from .base import (
     require,
     resize_labels,
 )
+from .label_map import TSV_NAME, find_label_map, read_label_map
 
 FPS = 30.0
 
@@ -46,7 +49,7 @@ class ScanNetDataset:
 
     layout = "scannet"
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, label_map: str | Path | None = None):
         self.root = Path(root)
         self.name = self.root.name
         for sub in ("color", "depth", "pose", "intrinsic"):
@@ -58,6 +61,17 @@ class ScanNetDataset:
         depth = _numbered(self.root / "depth", ".png")
         color = _numbered(self.root / "color", ".jpg") or _numbered(self.root / "color", ".png")
         labels_dir = self.root / "label-nyu40"
+        self.raw_to_nyu40 = None
+        if not labels_dir.is_dir() and (self.root / "label-filt").is_dir():
+            tsv = Path(label_map) if label_map is not None else find_label_map(self.root)
+            if tsv is None:
+                raise DatasetError(
+                    f"{self.root}: label-filt/ holds ScanNet's raw ids; give the label map "
+                    f"({TSV_NAME}, --label-map) to turn them into classes"
+                )
+            labels_dir = self.root / "label-filt"
+            self.raw_to_nyu40 = read_label_map(tsv)
+        self.labels_dir = labels_dir
         self.labels = _numbered(labels_dir, ".png") if labels_dir.is_dir() else None
         if not depth:
             raise DatasetError(f"{self.root / 'depth'}: empty sequence (no numbered .png depth images)")
@@ -91,8 +105,10 @@ class ScanNetDataset:
         labels = None
         if self.labels is not None:
             if i not in self.labels:
-                raise DatasetError(f"{self.root / 'label-nyu40'}: no label image for frame {i}")
+                raise DatasetError(f"{self.labels_dir}: no label image for frame {i}")
             raw = read_label_image(self.labels[i])
+            if self.raw_to_nyu40 is not None:
+                raw = self.raw_to_nyu40[raw]
             labels = nyu40_to_scannet20(resize_labels(raw, depth.shape))
         return Frame(i, color, depth, self.intrinsics, pose, i / FPS, labels)
 
