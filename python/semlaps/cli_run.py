@@ -143,6 +143,35 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_scannet(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .runtime import ModelError
+    from .scannet_eval import evaluate_split, read_split, table
+
+    if args.key_every is None:
+        args.key_every = 20  # the paper's key-frame spacing
+    cfg = config_from_args(args)
+    try:
+        names = read_split(args.split)
+        if args.limit:
+            names = names[: args.limit]
+        out = Path(args.out)
+        label_map = Path(args.label_map) if args.label_map else None
+        with tqdm(total=len(names), desc="eval-scannet", unit="scene") as bar:
+
+            def done(message: str) -> None:
+                bar.update(1)
+                bar.write(message)
+
+            results = evaluate_split(Path(args.scans), names, out, cfg, label_map, args.jobs, done)
+    except (DatasetError, ModelError, ValueError, OSError) as e:
+        raise CliError(str(e)) from e
+    print(table(results))
+    print(f"{len(names)} scenes; results.json and results.csv in {out} (per-scene matrices in {out / 'scenes'})")
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from PIL import Image
 
@@ -217,12 +246,12 @@ def _per_class(result) -> dict[str, Any]:
     return {"per_class": result.per_class()}
 
 
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """The options `config_from_args` reads."""
+def add_config_arguments(p: argparse.ArgumentParser, key_every: int = 10) -> None:
+    """The options `config_from_args` reads (`key_every`: the default the help names)."""
     fields = ", ".join(f.name for f in dataclasses.fields(MapperConfig))
     p.add_argument("--config", default=None, help="YAML file with settings")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=f"override a setting ({fields})")
-    p.add_argument("--key-every", type=int, default=None, help="frames between key-frames (default 10)")
+    p.add_argument("--key-every", type=int, default=None, help=f"frames between key-frames (default {key_every})")
     p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
     p.add_argument("--oracle-labels", action="store_true", help="fuse the dataset's own labels instead of the LPN")
 
@@ -270,6 +299,24 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--fused", action="store_true", help="score Bayesian fusion's labels, not SegConvNet's")
     p.add_argument("--json", action="store_true", help="print one JSON object (miou, macc, labels, per_class)")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "eval-scannet",
+        help="the paper's evaluation over a ScanNet split (3D after fusion and SegConvNet, and 2D)",
+        description="Maps every scene of the split sequentially (key-frames every 20 frames by default), "
+        "scores the labels on each scene's *_vh_clean_2.labels.ply vertices (after Bayesian fusion and after "
+        "SegConvNet) and the LPN on the labelled key-frames, and prints the summed per-class IoU, mIoU and "
+        "mAcc. Scene folders hold the export layout or <scene>.sens. Per-scene results are saved as they "
+        "finish, so a rerun resumes; results.json and results.csv hold the totals.",
+    )
+    p.add_argument("--scans", required=True, help="folder of scene folders (ScanNet's scans/)")
+    p.add_argument("--split", required=True, help="text file with one scene name per line (e.g. scannetv2_val.txt)")
+    p.add_argument("--out", default="semlaps-eval", help="results folder (default ./semlaps-eval)")
+    p.add_argument("--label-map", default=None, help="scannetv2-labels.combined.tsv (default: found near the scans)")
+    p.add_argument("--jobs", type=int, default=1, help="scenes evaluated in parallel processes (default 1)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split")
+    add_config_arguments(p, key_every=20)
+    p.set_defaults(func=cmd_eval_scannet)
 
     p = sub.add_parser(
         "render",

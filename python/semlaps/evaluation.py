@@ -33,6 +33,7 @@ class Scores:
     miou: float
     macc: float
     present: np.ndarray
+    confusion: np.ndarray | None = None  # the counts the scores came from
 
     def per_class(self) -> dict[str, dict[str, float]]:
         return {
@@ -55,4 +56,5 @@ def scores(confusion: np.ndarray) -> Scores:
         acc = np.where(present, tp / truth, np.nan)
     if not present.any():
         raise ValueError("the ground truth has no labelled element")
-    return Scores(iou, acc, float(np.nanmean(iou[present])), float(np.nanmean(acc[present])), present)
+    miou, macc = float(np.nanmean(iou[present])), float(np.nanmean(acc[present]))
+    return Scores(iou, acc, miou, macc, present, np.asarray(confusion, np.int64))
