@@ -67,9 +67,8 @@ def test_demo_maps_the_scene_with_the_shipped_lpn(tmp_path):
     assert "(lpn-small-rgbd, 3 views)" in r.stdout, r.stdout
     fused = float(re.search(r"Bayesian fusion: +mIoU ([0-9.]+)", r.stdout).group(1))
     refined = float(re.search(r"\+ SegConvNet: +mIoU ([0-9.]+)", r.stdout).group(1))
-    # Measured: 63.4 fused, 70.6 refined (over only 20 frames, 7 % of the room, SegConvNet
-    # loses: 73.6 -> 68.7; it was trained on maps of 60 frames and more).
-    assert fused > 55.0 and refined > fused + 3.0, r.stdout
+    # Measured: 63.4 fused, 77.9 refined (over only 20 frames, 7 % of the room: 73.6 -> 75.2).
+    assert fused > 55.0 and refined > fused + 5.0, r.stdout
     for stage in ("qpos", "segconv", "Hz median"):
         assert stage in r.stdout
 
