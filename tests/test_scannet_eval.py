@@ -47,7 +47,7 @@ def test_eval_scannet_scores_a_split_and_resumes(tmp_path):
     gt = next((scans / "scene0000_00").glob("*_vh_clean_2.labels.ply"))
     single = json.loads(_cli("eval", str(runs / "latest"), str(gt), "--fused", "--json").stdout)
     assert abs(single["miou"] - scores(files[0]["fusion"]).miou) < 1e-9
-    # Resume: both scenes are done already.
-    r = _cli(*args)
+    # Resume (through the process pool): both scenes are done already.
+    r = _cli(*args, "--jobs", "2")
     assert r.returncode == 0 and r.stdout.count("done before") == 2
     assert _cli("eval-scannet", "--scans", str(tmp_path), "--split", str(split)).returncode == 1

@@ -7,6 +7,7 @@ matrices over the scenes, as the benchmark does."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -105,14 +106,15 @@ def evaluate_split(
     if missing:
         raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of the split, e.g. {missing[0]}")
     args = (names, [scans] * len(names), [out] * len(names), [config] * len(names), [label_map] * len(names))
-    if jobs <= 1:
-        messages = map(_one, *args)
-    else:
-        pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"))
-        messages = pool.map(_one, *args)
-    for message in messages:
-        if progress is not None:
-            progress(message)
+    with contextlib.ExitStack() as stack:
+        if jobs <= 1:
+            messages = map(_one, *args)
+        else:
+            pool = stack.enter_context(ProcessPoolExecutor(jobs, mp_context=get_context("spawn")))
+            messages = pool.map(_one, *args)
+        for message in messages:
+            if progress is not None:
+                progress(message)
     total: dict[str, np.ndarray] = {}
     for n in names:
         with np.load(out / "scenes" / f"{n}.npz") as z:
