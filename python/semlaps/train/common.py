@@ -75,3 +75,11 @@ def device_for(rank: int) -> torch.device:
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def one_cycle(optimiser: torch.optim.Optimizer, lr: float, total: int, step: int) -> Any:
+    """The one-cycle schedule over `total` steps, positioned at `step`. Rebuilt this way
+    on resume, a run may also be given more epochs than it started with."""
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimiser, max_lr=lr, total_steps=max(total, step + 1), last_epoch=step - 1 if step else -1
+    )

@@ -203,11 +203,7 @@ def train(options: TrainOptions, train_sets: Sequence[Dataset], val_sets: Sequen
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         start_epoch, step, history = ckpt["epoch"], ckpt["step"], ckpt["history"]
-    # The schedule is rebuilt at the current step, so a resumed run may also be given
-    # more epochs than it started with.
-    schedule = torch.optim.lr_scheduler.OneCycleLR(
-        optimiser, max_lr=options.lr, total_steps=max(total, step + 1), last_epoch=step - 1 if step else -1
-    )
+    schedule = common.one_cycle(optimiser, options.lr, total, step)
     net: torch.nn.Module = DistributedDataParallel(model) if world > 1 else model
     best = max((h["val"]["miou"] for h in history if h.get("val")), default=-math.inf)
     run_steps = 0

@@ -179,9 +179,7 @@ def train_segconv(
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         start_epoch, step, history = ckpt["epoch"], ckpt["step"], ckpt["history"]
-    schedule = torch.optim.lr_scheduler.OneCycleLR(
-        optimiser, max_lr=options.lr, total_steps=max(total, step + 1), last_epoch=step - 1 if step else -1
-    )
+    schedule = common.one_cycle(optimiser, options.lr, total, step)
     net: torch.nn.Module = DistributedDataParallel(model) if world > 1 else model
     best = max((h["val"]["miou"] for h in history if h.get("val")), default=-math.inf)
     run_steps, stop = 0, False

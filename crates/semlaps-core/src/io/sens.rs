@@ -218,28 +218,19 @@ impl SensFile {
         let bad =
             |what: &str, why: String| Error::invalid(format!("{}: frame {i}: {what}: {why}", self.path.display()));
         let (cw, ch) = (h.color_width as usize, h.color_height as usize);
-        let rgb = match h.color_compression {
-            0 => color,
-            1 => {
-                let im = super::mcap::ros::CompressedImage {
-                    header: super::mcap::ros::Header { stamp: 0, frame_id: String::new() },
-                    format: "png".into(),
-                    data: &color,
-                };
-                super::mcap::compressed::decode_color(&im).map_err(|e| bad("colour", e))?.2
+        let rgb = if h.color_compression == 0 {
+            color
+        } else {
+            let im = super::mcap::ros::CompressedImage {
+                header: super::mcap::ros::Header { stamp: 0, frame_id: String::new() },
+                format: if h.color_compression == 1 { "png" } else { "jpeg" }.into(),
+                data: &color,
+            };
+            let (w, hh, rgb) = super::mcap::compressed::decode_color(&im).map_err(|e| bad("colour", e))?;
+            if (w, hh) != (cw, ch) {
+                return Err(bad("colour", format!("{w}x{hh}, the header says {cw}x{ch}")));
             }
-            _ => {
-                let im = super::mcap::ros::CompressedImage {
-                    header: super::mcap::ros::Header { stamp: 0, frame_id: String::new() },
-                    format: "jpeg".into(),
-                    data: &color,
-                };
-                let (w, hh, rgb) = super::mcap::compressed::decode_color(&im).map_err(|e| bad("colour", e))?;
-                if (w, hh) != (cw, ch) {
-                    return Err(bad("colour", format!("{w}x{hh}, the header says {cw}x{ch}")));
-                }
-                rgb
-            }
+            rgb
         };
         if rgb.len() != cw * ch * 3 {
             return Err(bad("colour", format!("{} bytes for {cw}x{ch}", rgb.len())));
