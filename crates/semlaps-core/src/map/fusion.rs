@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::{blocks_in_image_order, nearest_pixel, voxel_index, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE};
+use super::{blocks_in_image_order, nearest_pixel, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -37,6 +37,44 @@ pub struct ProbabilityImage<'a> {
     pub width: usize,
     pub height: usize,
     pub classes: usize,
+}
+
+/// A hint that `value` is read soon (nothing where the target has no such instruction).
+#[inline(always)]
+fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and reads nothing into the program; the pointer comes from a reference.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((value as *const T).cast::<i8>())
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}
+
+/// Multiplies `obs` (floored) into `prior` and renormalises. Written as lanes of eight
+/// partial sums and a reciprocal so that it vectorises: a float sum in one accumulator
+/// is a chain of dependent adds that the compiler must not reorder.
+#[inline]
+fn bayes_update(prior: &mut [f32], obs: &[f32]) {
+    const LANES: usize = 8;
+    let obs = &obs[..prior.len()];
+    let mut acc = [0f32; LANES];
+    let mut p_chunks = prior.chunks_exact_mut(LANES);
+    let mut o_chunks = obs.chunks_exact(LANES);
+    for (p, o) in (&mut p_chunks).zip(&mut o_chunks) {
+        for j in 0..LANES {
+            p[j] *= o[j].max(INPUT_FLOOR);
+            acc[j] += p[j];
+        }
+    }
+    for (p, o) in p_chunks.into_remainder().iter_mut().zip(o_chunks.remainder()) {
+        *p *= o.max(INPUT_FLOOR);
+        acc[0] += *p;
+    }
+    let inv = 1.0 / acc.iter().sum::<f32>();
+    for p in prior.iter_mut() {
+        *p = (*p * inv).max(STATE_FLOOR);
+    }
 }
 
 impl VoxelMap {
@@ -80,6 +118,9 @@ impl VoxelMap {
         let (dmin, dmax) = (self.config.min_depth, self.config.max_depth);
         let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
 
+        if !depth.iter().any(|&d| valid(d)) {
+            return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
+        }
         let candidates: Vec<usize> = self
             .touched_blocks(depth, k, pose, &valid, (w / FUSE_TOUCH_SAMPLES_ACROSS).max(1))
             .iter()
@@ -98,72 +139,88 @@ impl VoxelMap {
         let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
         let tr = world_to_cam.translation.vector.cast::<f32>();
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
-        // Pixel coordinates at the probability resolution (pixel centres at integers).
-        let (sx, sy) = (probs.width as f32 / w as f32, probs.height as f32 / h as f32);
+        // The probability pixel under each depth pixel (pixel centres at integers), as a
+        // row offset plus a column.
+        let scaled = |i: usize, from: usize, to: usize| {
+            nearest_pixel((i as f32 + 0.5) * to as f32 / from as f32 - 0.5, to).unwrap_or(to - 1)
+        };
+        let prob_col: Vec<usize> = (0..w).map(|u| scaled(u, w, probs.width)).collect();
+        let prob_row: Vec<usize> = (0..h).map(|v| scaled(v, h, probs.height) * probs.width).collect();
         let ordered = blocks_in_image_order(&mut self.blocks, &self.keys, &selected, vs, &world_to_cam, k);
         let keys = &self.keys;
         let results: Vec<(BlockKey, usize)> = ordered
             .into_par_iter()
-            .filter_map(|(i, block)| {
-                let key = keys[i];
-                let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
-                let c0 = rot
-                    * nalgebra::Vector3::new((origin[0] + 0.5) * vs, (origin[1] + 0.5) * vs, (origin[2] + 0.5) * vs)
-                    + tr;
-                let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
-                let mut fused = 0;
-                let mut q = vec![0f32; c];
-                for z in 0..BLOCK_SIDE {
-                    for y in 0..BLOCK_SIDE {
-                        for x in 0..BLOCK_SIDE {
-                            let vi = voxel_index(x, y, z);
-                            if block.weight[vi] <= 0.0 || block.tsdf[vi].abs() > band {
-                                continue;
-                            }
-                            // Camera coordinates stepped along the block's axes (no matrix product per voxel).
-                            let cam = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
-                            if cam.z <= 1e-6 {
-                                continue;
-                            }
-                            let (uf, vf) = (fx * cam.x / cam.z + cx, fy * cam.y / cam.z + cy);
-                            let (Some(u), Some(v)) = (nearest_pixel(uf, w), nearest_pixel(vf, h)) else {
-                                continue;
-                            };
-                            let d = depth[v * w + u];
-                            if !valid(d) || (d - cam.z).abs() > tolerance {
-                                continue;
-                            }
-                            let pu = nearest_pixel((uf + 0.5) * sx - 0.5, probs.width).unwrap_or(probs.width - 1);
-                            let pv = nearest_pixel((vf + 0.5) * sy - 0.5, probs.height).unwrap_or(probs.height - 1);
-                            let obs = &probs.data[(pv * probs.width + pu) * c..(pv * probs.width + pu + 1) * c];
-                            let store = block.labels.get_or_insert_with(LabelStore::new);
-                            if store.slot[vi] == LabelStore::NONE {
-                                store.slot[vi] = store.observations.len() as u16;
-                                store.observations.push(0);
-                                store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
-                            }
-                            let s = store.slot[vi] as usize;
-                            let prior = &mut store.probs[s * c..(s + 1) * c];
-                            let mut sum = 0.0;
-                            for ((qi, &pi), &oi) in q.iter_mut().zip(prior.iter()).zip(obs) {
-                                *qi = pi * oi.max(INPUT_FLOOR);
-                                sum += *qi;
-                            }
-                            for (pi, &qi) in prior.iter_mut().zip(&q) {
-                                *pi = (qi / sum).max(STATE_FLOOR);
-                            }
-                            store.observations[s] += 1;
-                            fused += 1;
+            // Per-task scratch: the band voxels of a block, then those that project into the image.
+            .map_init(
+                || (Vec::with_capacity(BLOCK_VOXELS), Vec::with_capacity(BLOCK_VOXELS)),
+                |(band_voxels, seen), (i, block)| {
+                    let key = keys[i];
+                    let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
+                    let c0 =
+                        rot * nalgebra::Vector3::new(
+                            (origin[0] + 0.5) * vs,
+                            (origin[1] + 0.5) * vs,
+                            (origin[2] + 0.5) * vs,
+                        ) + tr;
+                    let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
+                    // The voxels near the surface, then those of them inside the image: all
+                    // projected before any is fused, so that the depth and probability reads,
+                    // scattered over rows and mostly cache misses, are requested together
+                    // (prefetch hints) instead of one at a time.
+                    band_voxels.clear();
+                    band_voxels.extend(
+                        (0..BLOCK_VOXELS as u16)
+                            .filter(|&vi| block.weight[vi as usize] > 0.0 && block.tsdf[vi as usize].abs() <= band),
+                    );
+                    seen.clear();
+                    for &vi in band_voxels.iter() {
+                        let i = vi as usize;
+                        let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
+                        // Camera coordinates stepped along the block's axes (no matrix product per voxel).
+                        let cam = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
+                        if cam.z <= 1e-6 {
+                            continue;
                         }
+                        let inv_z = 1.0 / cam.z;
+                        let (Some(u), Some(v)) =
+                            (nearest_pixel(fx * cam.x * inv_z + cx, w), nearest_pixel(fy * cam.y * inv_z + cy, h))
+                        else {
+                            continue;
+                        };
+                        let (di, px) = (v * w + u, prob_row[v] + prob_col[u]);
+                        prefetch(&depth[di]);
+                        prefetch(&probs.data[px * c]);
+                        prefetch(&probs.data[px * c + c - 1]);
+                        seen.push((vi, cam.z, di as u32, px as u32));
                     }
-                }
-                if fused > 0 {
-                    block.updated = revision;
-                    Some((key, fused))
-                } else {
-                    None
-                }
-            })
+                    let mut fused = 0;
+                    for &(vi, z, di, px) in seen.iter() {
+                        let d = depth[di as usize];
+                        if !valid(d) || (d - z).abs() > tolerance {
+                            continue;
+                        }
+                        let (vi, px) = (vi as usize, px as usize);
+                        let obs = &probs.data[px * c..(px + 1) * c];
+                        let store = block.labels.get_or_insert_with(LabelStore::new);
+                        if store.slot[vi] == LabelStore::NONE {
+                            store.slot[vi] = store.observations.len() as u16;
+                            store.observations.push(0);
+                            store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
+                        }
+                        let s = store.slot[vi] as usize;
+                        bayes_update(&mut store.probs[s * c..(s + 1) * c], obs);
+                        store.observations[s] += 1;
+                        fused += 1;
+                    }
+                    if fused > 0 {
+                        block.updated = revision;
+                        Some((key, fused))
+                    } else {
+                        None
+                    }
+                },
+            )
+            .flatten()
             .collect();
         Ok(FuseUpdate {
             revision,
@@ -265,6 +322,9 @@ mod tests {
         assert!(map.fuse(&img, &wall(&k), &k, &pose, 0.05).is_err());
         let short = ProbabilityImage { data: &probs[..100], width: 40, height: 30, classes: 21 };
         assert!(map.fuse(&short, &wall(&k), &k, &pose, 0.05).is_err());
+        let img = ProbabilityImage { data: &probs, width: 40, height: 30, classes: 21 };
+        let err = map.fuse(&img, &vec![0.0; 40 * 30], &k, &pose, 0.05).unwrap_err().to_string();
+        assert!(err.contains("no valid pixel"), "{err}");
         assert_eq!(map.revision(), rev + 1, "only the valid call counted");
     }
 }
