@@ -14,8 +14,8 @@ source .venv/bin/activate
 export PIP_CONSTRAINT="$PWD/constraints.txt"
 python -m pip install -q --disable-pip-version-check "maturin>=1.7,<2"
 
-echo "== build and install (maturin develop, with the test, train and viz extras)"
-maturin develop -q --extras test,train,viz
+echo "== build and install (maturin develop, with the test, train, viz and ray extras)"
+maturin develop -q --extras test,train,viz,ray
 
 echo "== rust: fmt, clippy, tests"
 cargo fmt --all --check

@@ -70,6 +70,35 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seeds(text: str) -> list[int]:
+    """'0..3' -> [0, 1, 2, 3]; '5' -> [5]; '' -> []."""
+    if not text:
+        return []
+    lo, sep, hi = text.partition("..")
+    try:
+        return list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected a seed or a range such as 0..3, got {text!r}") from e
+
+
+def cmd_synth_scannet(args: argparse.Namespace) -> int:
+    from .synthetic_scannet import write_tree
+
+    if set(args.train) & set(args.val):
+        raise CliError(f"seeds {sorted(set(args.train) & set(args.val))} are in both splits")
+    out = _writable_dir(Path(args.out))
+    splits = {"train": args.train, "val": args.val}
+    try:
+        with tqdm(total=args.frames * (len(args.train) + len(args.val)), desc="synth-scannet", unit="frame") as bar:
+            names = write_tree(out, splits, args.frames, args.width, args.height, args.sensor, args.color_scale,
+                               args.label_every, progress=bar.update)  # fmt: skip
+    except (ValueError, OSError) as e:
+        raise CliError(str(e)) from e
+    for split, scenes in names.items():
+        print(f"{split}: {len(scenes)} scene(s) in {out / 'scans'}, listed in {out / f'scannetv2_{split}.txt'}")
+    return 0
+
+
 def cmd_export_sens(args: argparse.Namespace) -> int:
     from .sens_export import export_sens
 
@@ -191,6 +220,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser(
+        "synth-scannet",
+        help="generate synthetic scenes in ScanNet's raw folder structure (for trying the ScanNet commands)",
+        description="Writes OUT/scans/sceneNNNN_00/ per seed with sceneNNNN_00.sens (JPEG colour, zlib depth, "
+        "poses), sceneNNNN_00_2d-label-filt.zip (raw label ids) and sceneNNNN_00_vh_clean_2.labels.ply (NYU40 "
+        "per vertex), plus OUT/scannetv2-labels.combined.tsv and the split lists OUT/scannetv2_train.txt and "
+        "OUT/scannetv2_val.txt: everything the README's ScanNet commands read.",
+    )
+    p.add_argument("--out", required=True, help="output folder (the ScanNet root)")
+    p.add_argument("--train", type=_seeds, default=_seeds("0..1"), help="seeds of the training scenes (default 0..1)")
+    p.add_argument("--val", type=_seeds, default=_seeds("2"), help="seeds of the validation scenes (default 2)")
+    p.add_argument("--frames", type=int, default=60, help="frames per scene (default 60)")
+    p.add_argument("--width", type=int, default=160, help="depth width (default 160)")
+    p.add_argument("--height", type=int, default=120, help="depth height (default 120)")
+    p.add_argument("--sensor", choices=SENSORS, default="kinect", help="depth sensor model (default kinect)")
+    p.add_argument("--color-scale", type=int, default=2, help="colour is this many times the depth size (default 2)")
+    p.add_argument("--label-every", type=int, default=1, help="a label image every N frames (default 1)")
+    p.set_defaults(func=cmd_synth_scannet)
+
+    p = sub.add_parser(
         "oseg",
         help="over-segment a mesh (QPOS, Felzenszwalb or supervoxels) and score it",
         description="Over-segments a triangle mesh PLY and writes a ScanNet-style segs.json (segIndices). "
@@ -226,6 +274,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _apply_recipe(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: list[str] | None):
+    """With `--config RECIPE`, the recipe's options for the command become its defaults
+    (so options on the command line still win) and the arguments are parsed again."""
+    from . import recipes
+
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    command = subparsers.choices[args.command]
+    try:
+        config = recipes.load(args.config, args.command, takes_mapper=hasattr(args, "set"))
+    except ValueError as e:
+        raise CliError(str(e)) from e
+    dests = {a.dest for a in command._actions} - {"help", "config"}
+    unknown = sorted(set(config.options) - dests)
+    if unknown:
+        raise CliError(f"{config.source}: {args.command} has no option(s) {', '.join(unknown)}")
+    command.set_defaults(**config.options)
+    return parser.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -233,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        if getattr(args, "config", None):
+            args = _apply_recipe(parser, args, argv)
         return int(args.func(args))
     except CliError as e:
         print(f"semlaps: error: {e}", file=sys.stderr)

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .cli_common import CliError, need_torch, open_datasets, parse_size
+from .cli_common import CliError, add_split_arguments, need_torch, open_datasets, parse_size, split_paths
 from .datasets import DatasetError
 
 
@@ -66,7 +66,10 @@ def cmd_train_lpn(args: argparse.Namespace) -> int:
     )
     if args.resume and not (options.out / "last.pt").is_file():
         raise CliError(f"--resume: no checkpoint at {options.out / 'last.pt'}")
-    train_sets, val_sets = open_datasets(args.train), open_datasets(args.val or [])
+    train_sets = open_datasets((args.train or []) + split_paths(args, args.train_split))
+    val_sets = open_datasets((args.val or []) + split_paths(args, args.val_split))
+    if not train_sets:
+        raise CliError("no training scenes: give --train, or --scans DIR --train-split FILE")
     try:
         result = train(options, train_sets, val_sets)
     except (CheckpointError, DatasetError, ValueError) as e:
@@ -143,8 +146,9 @@ def add_parsers(sub: Any) -> None:
         "sensor=kinect'). Writes last.pt (resumable), best.pt (by validation mIoU) and history.json. "
         "For several processes use: torchrun --nproc_per_node N -m semlaps.cli train-lpn ...",
     )
-    p.add_argument("--train", nargs="+", required=True, help="training sequences")
+    p.add_argument("--train", nargs="+", default=None, help="training sequences")
     p.add_argument("--val", nargs="*", default=None, help="validation sequences (2D mIoU after each epoch)")
+    add_split_arguments(p, "train", "val")
     p.add_argument("--out", required=True, help="run folder for checkpoints and history")
     p.add_argument("--backbone", choices=("large", "small"), default="large", help="MobileNetV3 size (default large)")
     p.add_argument("--rgb-only", action="store_true", help="drop the depth encoder (depth still re-projects)")
@@ -177,6 +181,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--workers", type=int, default=0, help="data-loading processes (default 0)")
     p.add_argument("--seed", type=int, default=0, help="default 0")
+    p.add_argument("--config", default=None, help="a recipe of option defaults (scannet: the paper's settings)")
     p.set_defaults(func=cmd_train_lpn)
 
     p = sub.add_parser(

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import CliError
+from . import recipes
+from .cli_common import CliError, add_parallel_arguments
 from .datasets import LAYOUTS, DatasetError, open_dataset
 from .pipeline import STAGES, MapperConfig
 
@@ -18,7 +19,10 @@ from .pipeline import STAGES, MapperConfig
 def config_from_args(args: argparse.Namespace) -> MapperConfig:
     """The MapperConfig from --config, --set and the shortcut options."""
     try:
-        cfg = MapperConfig.load(args.config) if args.config else MapperConfig()
+        cfg = MapperConfig()
+        if args.config:
+            config = recipes.load(args.config, args.command, takes_mapper=True)
+            cfg = cfg.updated(config.mapper, config.source)
         overrides = {}
         for item in args.set or []:
             key, sep, value = item.partition("=")
@@ -164,8 +168,8 @@ def cmd_eval_scannet(args: argparse.Namespace) -> int:
                 bar.update(1)
                 bar.write(message)
 
-            results = evaluate_split(Path(args.scans), names, out, cfg, label_map, args.jobs, done)
-    except (DatasetError, ModelError, ValueError, OSError) as e:
+            results = evaluate_split(Path(args.scans), names, out, cfg, label_map, args.jobs, done, args.ray)
+    except (DatasetError, ModelError, ValueError, OSError, RuntimeError) as e:
         raise CliError(str(e)) from e
     print(table(results))
     print(f"{len(names)} scenes; results.json and results.csv in {out} (per-scene matrices in {out / 'scenes'})")
@@ -249,7 +253,11 @@ def _per_class(result) -> dict[str, Any]:
 def add_config_arguments(p: argparse.ArgumentParser, key_every: int = 10) -> None:
     """The options `config_from_args` reads (`key_every`: the default the help names)."""
     fields = ", ".join(f.name for f in dataclasses.fields(MapperConfig))
-    p.add_argument("--config", default=None, help="YAML file with settings")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="YAML file of pipeline settings, or a recipe: a packaged name (scannet: the paper's settings) or file",
+    )
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=f"override a setting ({fields})")
     p.add_argument("--key-every", type=int, default=None, help=f"frames between key-frames (default {key_every})")
     p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
@@ -313,7 +321,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--split", required=True, help="text file with one scene name per line (e.g. scannetv2_val.txt)")
     p.add_argument("--out", default="semlaps-eval", help="results folder (default ./semlaps-eval)")
     p.add_argument("--label-map", default=None, help="scannetv2-labels.combined.tsv (default: found near the scans)")
-    p.add_argument("--jobs", type=int, default=1, help="scenes evaluated in parallel processes (default 1)")
+    add_parallel_arguments(p, "scenes evaluated")
     p.add_argument("--limit", type=int, default=None, help="only the first N scenes of the split")
     add_config_arguments(p, key_every=20)
     p.set_defaults(func=cmd_eval_scannet)

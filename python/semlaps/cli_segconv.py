@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .cli_common import CliError, need_torch
+from .cli_common import CliError, add_parallel_arguments, add_split_arguments, need_torch, split_paths
 from .datasets import DatasetError
 
 
@@ -21,9 +21,11 @@ def cmd_make_segments(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        specs = [s for spec in args.data for s in expand_spec(spec)]
+        specs = [s for spec in args.data for s in expand_spec(spec)] + split_paths(args, args.split)
     except ValueError as e:
         raise CliError(str(e)) from e
+    if not specs:
+        raise CliError("no scenes: give them as arguments, or --scans DIR --split FILE")
     try:
         with tqdm(total=len(specs), desc="make-segments", unit="scene") as bar:
 
@@ -31,10 +33,9 @@ def cmd_make_segments(args: argparse.Namespace) -> int:
                 bar.update(1)
                 bar.write(message)
 
-            make_segments(
-                specs, Path(args.out), cfg, args.k, args.jobs, args.dataloader, done, args.snapshots, args.recipe
-            )
-    except (DatasetError, ModelError, ValueError, OSError) as e:
+            make_segments(specs, Path(args.out), cfg, args.k, args.jobs, args.dataloader, done, args.snapshots,
+                          args.recipe, args.ray)  # fmt: skip
+    except (DatasetError, ModelError, ValueError, OSError, RuntimeError) as e:
         raise CliError(str(e)) from e
     print(f"segments of {len(specs)} scene(s) in {args.out}")
     return 0
@@ -99,10 +100,11 @@ def add_parsers(sub: Any) -> None:
         "labelled mesh). Scenes already done (OUT/<scene>.done) are skipped, so an "
         "interrupted run resumes. Needs no torch.",
     )
-    p.add_argument("data", nargs="+", help="scenes (paths or synthetic specs; seed=A..B expands)")
+    p.add_argument("data", nargs="*", help="scenes (paths or synthetic specs; seed=A..B expands)")
+    add_split_arguments(p, "")
     p.add_argument("--out", required=True, help="folder for the scene files")
     p.add_argument("--k", type=int, default=64, help="neighbours saved per segment (default 64; train with K <= it)")
-    p.add_argument("--jobs", type=int, default=1, help="scenes mapped in parallel processes (default 1)")
+    add_parallel_arguments(p, "scenes mapped")
     p.add_argument(
         "--snapshots", type=int, default=4, help="save the map after 1/N, 2/N, ... of each sequence (default 4)"
     )
@@ -139,6 +141,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop this run after N steps (resume later)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--seed", type=int, default=0, help="default 0")
+    p.add_argument("--config", default=None, help="a recipe of option defaults (scannet: the paper's settings)")
     p.set_defaults(func=cmd_train_segconv)
 
     p = sub.add_parser(

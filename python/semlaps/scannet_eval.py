@@ -7,12 +7,9 @@ matrices over the scenes, as the benchmark does."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +18,7 @@ from .classes import CLASS_NAMES, NUM_CLASSES
 from .datasets import DatasetError, ScanNetDataset, SensDataset
 from .evaluation import Scores, confusion_matrix, scores
 from .mapping import evaluate_on_mesh
+from .parallel import run_scenes
 from .pipeline import Mapper, MapperConfig
 
 KINDS = ("fusion", "segconv", "2d")
@@ -36,13 +34,23 @@ def read_split(path: str | Path) -> list[str]:
     return names
 
 
+def split_scenes(scans: str | Path, split: str | Path) -> list[Path]:
+    """The scene folders under `scans` that the split list names (all must exist)."""
+    scans = Path(scans)
+    folders = [scans / name for name in read_split(split)]
+    missing = [f.name for f in folders if not f.is_dir()]
+    if missing:
+        raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of {split}, e.g. {missing[0]}")
+    return folders
+
+
 def open_scene(folder: Path, label_map: Path | None = None):
     """A scene folder: ScanNet's export layout, or the raw one with `<scene>.sens`."""
     if (folder / "pose").is_dir():
         return ScanNetDataset(folder, label_map)
     sens = folder / f"{folder.name}.sens"
     if sens.is_file():
-        return SensDataset(sens)
+        return SensDataset(sens, label_map)
     raise DatasetError(f"{folder}: neither the export layout (color/ depth/ pose/) nor {sens.name}")
 
 
@@ -98,23 +106,21 @@ def evaluate_split(
     label_map: Path | None = None,
     jobs: int = 1,
     progress: Callable[[str], None] | None = None,
+    ray_address: str | None = None,
 ) -> dict[str, Scores]:
-    """Evaluates the scenes (skipping those already saved under `out/scenes/`) and
-    returns the summed scores per kind; writes `results.json` and `results.csv`."""
+    """Evaluates the scenes (skipping those already saved under `out/scenes/`), `jobs` at
+    a time or as Ray tasks (`run_scenes`), and returns the summed scores per kind; writes
+    `results.json` and `results.csv`."""
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     missing = [n for n in names if not (scans / n).is_dir()]
     if missing:
         raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of the split, e.g. {missing[0]}")
-    args = (names, [scans] * len(names), [out] * len(names), [config] * len(names), [label_map] * len(names))
-    with contextlib.ExitStack() as stack:
-        if jobs <= 1:
-            messages = map(_one, *args)
-        else:
-            pool = stack.enter_context(ProcessPoolExecutor(jobs, mp_context=get_context("spawn")))
-            messages = pool.map(_one, *args)
-        for message in messages:
-            if progress is not None:
-                progress(message)
+    if jobs > 1 or ray_address is not None:
+        config = config.updated({"threads": 1})  # the workers share the cores
+    scenes = [(name, (name, scans, out, config, label_map)) for name in names]
+    for message in run_scenes(_one, scenes, jobs, ray_address):
+        if progress is not None:
+            progress(message)
     total: dict[str, np.ndarray] = {}
     for n in names:
         with np.load(out / "scenes" / f"{n}.npz") as z:

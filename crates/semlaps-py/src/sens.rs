@@ -21,6 +21,28 @@ fn mat4<'py>(py: Python<'py>, m: &[f32; 16]) -> Bound<'py, numpy::PyArray2<f64>>
     Array2::from_shape_fn((4, 4), |(r, c)| m[r * 4 + c] as f64).into_pyarray(py)
 }
 
+fn frame_dict<'py>(py: Python<'py>, h: &sens::SensHeader, f: sens::SensFrame) -> PyResult<Bound<'py, PyDict>> {
+    let shape = |e: numpy::ndarray::ShapeError| PyValueError::new_err(e.to_string());
+    let d = PyDict::new(py);
+    let (cw, ch) = (h.color_width as usize, h.color_height as usize);
+    let (dw, dh) = (h.depth_width as usize, h.depth_height as usize);
+    d.set_item("color", Array3::from_shape_vec((ch, cw, 3), f.color).map_err(shape)?.into_pyarray(py))?;
+    d.set_item("depth", Array2::from_shape_vec((dh, dw), f.depth).map_err(shape)?.into_pyarray(py))?;
+    d.set_item("pose", mat4(py, &f.pose))?;
+    d.set_item("timestamp_color", f.timestamp_color)?;
+    d.set_item("timestamp_depth", f.timestamp_depth)?;
+    Ok(d)
+}
+
+impl SensFile {
+    fn check(&self, i: usize) -> PyResult<()> {
+        if i >= self.inner.len() {
+            return Err(PyIndexError::new_err(format!("frame {i} out of range (the file has {})", self.inner.len())));
+        }
+        Ok(())
+    }
+}
+
 #[pymethods]
 impl SensFile {
     /// Opens `path` and indexes its frames (no payload is read).
@@ -67,22 +89,21 @@ impl SensFile {
     /// Frame `i`: {"color" (H, W, 3) uint8 at the colour size, "depth" (h, w) float32
     /// metres at the depth size, "pose" (4, 4), "timestamp_color", "timestamp_depth"}.
     fn frame<'py>(&mut self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyDict>> {
-        if i >= self.inner.len() {
-            return Err(PyIndexError::new_err(format!("frame {i} out of range (the file has {})", self.inner.len())));
-        }
+        self.check(i)?;
         let inner = &mut self.inner;
         let f = run(py, || inner.frame(i))?;
-        let h = &self.inner.header;
-        let shape = |e: numpy::ndarray::ShapeError| PyValueError::new_err(e.to_string());
-        let d = PyDict::new(py);
-        let (cw, ch) = (h.color_width as usize, h.color_height as usize);
-        let (dw, dh) = (h.depth_width as usize, h.depth_height as usize);
-        d.set_item("color", Array3::from_shape_vec((ch, cw, 3), f.color).map_err(shape)?.into_pyarray(py))?;
-        d.set_item("depth", Array2::from_shape_vec((dh, dw), f.depth).map_err(shape)?.into_pyarray(py))?;
-        d.set_item("pose", mat4(py, &f.pose))?;
-        d.set_item("timestamp_color", f.timestamp_color)?;
-        d.set_item("timestamp_depth", f.timestamp_depth)?;
-        Ok(d)
+        frame_dict(py, &self.inner.header, f)
+    }
+
+    /// Frames `indices` as `frame` gives them, decoded in parallel (the GIL released).
+    fn frames<'py>(&mut self, py: Python<'py>, indices: Vec<usize>) -> PyResult<Vec<Bound<'py, PyDict>>> {
+        for &i in &indices {
+            self.check(i)?;
+        }
+        let inner = &mut self.inner;
+        let decoded = run(py, || Ok(inner.frames(&indices)))?;
+        let header = &self.inner.header;
+        decoded.into_iter().map(|f| frame_dict(py, header, f.map_err(crate::to_py_err)?)).collect()
     }
 
     /// The stored colour and depth payloads of frame `i`, undecoded.

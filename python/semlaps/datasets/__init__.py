@@ -16,7 +16,7 @@ from .tum import TUMDataset
 LAYOUTS = {
     "tum": (TUMDataset, "rgb.txt + depth.txt + groundtruth.txt (TUM RGB-D)"),
     "scannet": (ScanNetDataset, "color/ depth/ pose/ intrinsic/ (ScanNet export)"),
-    "sens": (SensDataset, "a ScanNet .sens sensor stream"),
+    "sens": (SensDataset, "a ScanNet .sens sensor stream, or a raw scene folder holding <scene>.sens"),
     "folder": (FolderDataset, "images/ depth/ poses.txt K.txt"),
     "mcap": (McapDataset, "a .mcap log, or a rosbag2 folder with one (ROS 2 images, camera info, /tf)"),
     "synthetic": (None, "'synthetic:seed=N,frames=N,...' (generated, no files)"),

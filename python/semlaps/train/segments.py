@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ import numpy as np
 from .. import _core
 from ..classes import NUM_CLASSES, nyu40_to_scannet20
 from ..datasets import Dataset, DatasetError, open_dataset
+from ..parallel import run_scenes
 from ..pipeline import Mapper, MapperConfig
 from ..segments import map_segments, segconv_inputs
 
@@ -171,28 +170,18 @@ def make_segments(
     progress: Callable[[str], None] | None = None,
     snapshots: int = 1,
     recipe: str = "pipeline",
+    ray_address: str | None = None,
 ) -> None:
     """Writes OUT/<scene>-f<frames>.npz (one per snapshot) and OUT/<scene>.done for
-    every dataset spec, `jobs` scenes at a time. `recipe` "pipeline" takes the live
-    map's segments; "mesh" QPOS on the ground-truth mesh (`mesh_recipe_segments`)."""
+    every dataset spec, `jobs` scenes at a time (or as Ray tasks, see `run_scenes`).
+    `recipe` "pipeline" takes the live map's segments; "mesh" QPOS on the ground-truth
+    mesh (`mesh_recipe_segments`)."""
     if recipe not in ("pipeline", "mesh"):
         raise ValueError(f"recipe must be 'pipeline' or 'mesh', got {recipe!r}")
     out.mkdir(parents=True, exist_ok=True)
-    if jobs <= 1:
-        for spec in specs:
-            message = _one(spec, layout, config, k, snapshots, out, recipe)
-            if progress is not None:
-                progress(message)
-        return
-    # One onnxruntime thread per process: the processes share the cores.
-    config = config.updated({"threads": 1})
-    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_single_threaded) as pool:
-        n = len(specs)
-        args = ([layout] * n, [config] * n, [k] * n, [snapshots] * n, [out] * n, [recipe] * n)
-        for message in pool.map(_one, specs, *args):
-            if progress is not None:
-                progress(message)
-
-
-def _single_threaded() -> None:
-    os.environ["RAYON_NUM_THREADS"] = "1"
+    if jobs > 1 or ray_address is not None:
+        config = config.updated({"threads": 1})  # the workers share the cores
+    scenes = [(spec, (spec, layout, config, k, snapshots, out, recipe)) for spec in specs]
+    for message in run_scenes(_one, scenes, jobs, ray_address):
+        if progress is not None:
+            progress(message)

@@ -9,6 +9,8 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
+
 use crate::{Error, Result};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -214,6 +216,18 @@ impl SensFile {
 
     pub fn frame(&mut self, i: usize) -> Result<SensFrame> {
         let (e, color, depth) = self.payloads(i)?;
+        self.decode(i, e, color, depth)
+    }
+
+    /// Frames `indices`, read in turn and decoded in parallel (JPEG and zlib decoding is
+    /// most of the time). One result per index, in order.
+    pub fn frames(&mut self, indices: &[usize]) -> Vec<Result<SensFrame>> {
+        let payloads: Vec<_> = indices.iter().map(|&i| (i, self.payloads(i))).collect();
+        let this = &*self;
+        payloads.into_par_iter().map(|(i, p)| p.and_then(|(e, color, depth)| this.decode(i, e, color, depth))).collect()
+    }
+
+    fn decode(&self, i: usize, e: Entry, color: Vec<u8>, depth: Vec<u8>) -> Result<SensFrame> {
         let h = &self.header;
         let bad =
             |what: &str, why: String| Error::invalid(format!("{}: frame {i}: {what}: {why}", self.path.display()));
