@@ -21,10 +21,14 @@ fn mat4<'py>(py: Python<'py>, m: &[f32; 16]) -> Bound<'py, numpy::PyArray2<f64>>
     Array2::from_shape_fn((4, 4), |(r, c)| m[r * 4 + c] as f64).into_pyarray(py)
 }
 
-fn frame_dict<'py>(py: Python<'py>, h: &sens::SensHeader, f: sens::SensFrame) -> PyResult<Bound<'py, PyDict>> {
+fn frame_dict<'py>(
+    py: Python<'py>,
+    (cw, ch): (usize, usize),
+    h: &sens::SensHeader,
+    f: sens::SensFrame,
+) -> PyResult<Bound<'py, PyDict>> {
     let shape = |e: numpy::ndarray::ShapeError| PyValueError::new_err(e.to_string());
     let d = PyDict::new(py);
-    let (cw, ch) = (h.color_width as usize, h.color_height as usize);
     let (dw, dh) = (h.depth_width as usize, h.depth_height as usize);
     d.set_item("color", Array3::from_shape_vec((ch, cw, 3), f.color).map_err(shape)?.into_pyarray(py))?;
     d.set_item("depth", Array2::from_shape_vec((dh, dw), f.depth).map_err(shape)?.into_pyarray(py))?;
@@ -92,18 +96,27 @@ impl SensFile {
         self.check(i)?;
         let inner = &mut self.inner;
         let f = run(py, || inner.frame(i))?;
-        frame_dict(py, &self.inner.header, f)
+        let h = &self.inner.header;
+        frame_dict(py, (h.color_width as usize, h.color_height as usize), h, f)
     }
 
-    /// Frames `indices` as `frame` gives them, decoded in parallel (the GIL released).
-    fn frames<'py>(&mut self, py: Python<'py>, indices: Vec<usize>) -> PyResult<Vec<Bound<'py, PyDict>>> {
+    /// Frames `indices` as `frame` gives them, decoded in parallel (the GIL released), with
+    /// colour resized (bilinear) to `color_size` = (width, height) when given.
+    #[pyo3(signature = (indices, color_size=None))]
+    fn frames<'py>(
+        &mut self,
+        py: Python<'py>,
+        indices: Vec<usize>,
+        color_size: Option<(usize, usize)>,
+    ) -> PyResult<Vec<Bound<'py, PyDict>>> {
         for &i in &indices {
             self.check(i)?;
         }
         let inner = &mut self.inner;
-        let decoded = run(py, || Ok(inner.frames(&indices)))?;
-        let header = &self.inner.header;
-        decoded.into_iter().map(|f| frame_dict(py, header, f.map_err(crate::to_py_err)?)).collect()
+        let decoded = run(py, || Ok(inner.frames(&indices, color_size)))?;
+        let h = &self.inner.header;
+        let size = color_size.unwrap_or((h.color_width as usize, h.color_height as usize));
+        decoded.into_iter().map(|f| frame_dict(py, size, h, f.map_err(crate::to_py_err)?)).collect()
     }
 
     /// The stored colour and depth payloads of frame `i`, undecoded.

@@ -1,6 +1,6 @@
 """ScanNet's `.sens` sensor streams, read natively by the core (no python2 SensReader):
 colour (JPEG) and depth (zlib uint16) per frame with the camera-to-world pose. Colour is
-resized to the depth image, whose intrinsics the frames carry; frames whose pose is
+resized to the depth image (in the core), whose intrinsics the frames carry; frames whose pose is
 invalid (-inf, where ScanNet's tracking failed) are skipped with a warning.
 
 A raw scene folder (`scans/<scene>/` holding `<scene>.sens`) opens the same way, and the scene's label images
@@ -16,11 +16,14 @@ import numpy as np
 
 from .. import _core
 from ..classes import nyu40_to_scannet20
-from .base import DatasetError, Frame, check_index, fit_to_depth, load_intrinsics, resize_labels
+from .base import DatasetError, Frame, check_index, load_intrinsics, resize_labels
 from .label_map import RawLabelFrames
 
 # Frames decoded together (in parallel, in the core) once reading goes in order.
 READ_AHEAD = 8
+# Colour is resized onto depth when their aspect ratios agree this well (ScanNet's 1296x968
+# and 640x480 differ by 0.4 %).
+ASPECT_TOLERANCE = 0.02
 
 
 class SensDataset:
@@ -46,6 +49,11 @@ class SensDataset:
             warnings.warn(f"{self.path}: skipped {skipped} frame(s) with invalid (inf/NaN) poses", stacklevel=2)
         if not self.frames:
             raise DatasetError(f"{self.path}: no frame with a valid pose")
+        (cw, ch), (dw, dh) = self.header["color_size"], self.header["depth_size"]
+        if abs((cw / ch) / (dw / dh) - 1.0) > ASPECT_TOLERANCE:
+            raise DatasetError(f"{self.path}: colour is {cw}x{ch} but depth is {dw}x{dh}; their aspect ratios "
+                               "differ, so colour cannot be resized onto depth")  # fmt: skip
+        self.depth_size = (dw, dh)
         # Only a scene folder named like the stream holds the stream's labels.
         self.labels = RawLabelFrames.find(self.root, label_map) if self.root.name == self.name else None
         self._ahead: dict[int, dict] = {}
@@ -60,7 +68,8 @@ class SensDataset:
             stop = min(index + READ_AHEAD, len(self)) if index == self._last + 1 else index + 1
             batch = range(index, stop)
             try:
-                self._ahead = dict(zip(batch, self.sens.frames([self.frames[j] for j in batch]), strict=True))
+                frames = self.sens.frames([self.frames[j] for j in batch], color_size=self.depth_size)
+                self._ahead = dict(zip(batch, frames, strict=True))
             except ValueError as e:
                 raise DatasetError(str(e)) from e
         self._last = index
@@ -70,12 +79,11 @@ class SensDataset:
         index = check_index(index, len(self))
         i = self.frames[index]
         f = self._decoded(index)
-        color = fit_to_depth(f["color"], f["depth"].shape, f"{self.path} frame {i}")
         labels = None
         if self.labels is not None:
             nyu40 = self.labels.nyu40(i)
             labels = None if nyu40 is None else nyu40_to_scannet20(resize_labels(nyu40, f["depth"].shape))
-        return Frame(i, color, f["depth"], self.intrinsics.copy(), f["pose"], f["timestamp_depth"] * 1e-6, labels)
+        return Frame(i, f["color"], f["depth"], self.intrinsics.copy(), f["pose"], f["timestamp_depth"] * 1e-6, labels)
 
     @staticmethod
     def detect(path: Path) -> bool:

@@ -220,11 +220,22 @@ impl SensFile {
     }
 
     /// Frames `indices`, read in turn and decoded in parallel (JPEG and zlib decoding is
-    /// most of the time). One result per index, in order.
-    pub fn frames(&mut self, indices: &[usize]) -> Vec<Result<SensFrame>> {
+    /// most of the time), colour resized to `color_size` (width, height) when given.
+    /// One result per index, in order.
+    pub fn frames(&mut self, indices: &[usize], color_size: Option<(usize, usize)>) -> Vec<Result<SensFrame>> {
         let payloads: Vec<_> = indices.iter().map(|&i| (i, self.payloads(i))).collect();
         let this = &*self;
-        payloads.into_par_iter().map(|(i, p)| p.and_then(|(e, color, depth)| this.decode(i, e, color, depth))).collect()
+        let (cw, ch) = (self.header.color_width as usize, self.header.color_height as usize);
+        payloads
+            .into_par_iter()
+            .map(|(i, p)| {
+                let mut f = p.and_then(|(e, color, depth)| this.decode(i, e, color, depth))?;
+                if let Some((w, h)) = color_size.filter(|&size| size != (cw, ch)) {
+                    f.color = resize_rgb(f.color, (cw, ch), (w, h))?;
+                }
+                Ok(f)
+            })
+            .collect()
     }
 
     fn decode(&self, i: usize, e: Entry, color: Vec<u8>, depth: Vec<u8>) -> Result<SensFrame> {
@@ -274,4 +285,19 @@ impl SensFile {
             depth,
         })
     }
+}
+
+/// Bilinear resize of packed RGB8 (`from` and `to` are width, height), with the filter
+/// widened when shrinking so that every source pixel counts.
+fn resize_rgb(rgb: Vec<u8>, from: (usize, usize), to: (usize, usize)) -> Result<Vec<u8>> {
+    use fast_image_resize::{images::Image, FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+    let bad = |e: &dyn std::fmt::Display| Error::invalid(format!("cannot resize colour to {}x{}: {e}", to.0, to.1));
+    if to.0 == 0 || to.1 == 0 {
+        return Err(bad(&"empty size"));
+    }
+    let src = Image::from_vec_u8(from.0 as u32, from.1 as u32, rgb, PixelType::U8x3).map_err(|e| bad(&e))?;
+    let mut dst = Image::new(to.0 as u32, to.1 as u32, PixelType::U8x3);
+    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    Resizer::new().resize(&src, &mut dst, &options).map_err(|e| bad(&e))?;
+    Ok(dst.into_vec())
 }
