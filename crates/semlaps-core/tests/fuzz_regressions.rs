@@ -11,6 +11,8 @@ fn fuzz_found_logs_are_handled_cleanly() {
         let path = entry.unwrap().path();
         // channel-string-length.mcap: a Channel record whose topic length is ~2.3 GB; the
         // mcap crate reserves that much before failing (harmless with overcommit).
+        // attachment-length.mcap: an Attachment record too short for its own header, on
+        // which the mcap crate's record parser panics; the stream skips attachments unparsed.
         let result = std::panic::catch_unwind(|| RgbdLog::open(&path, &RgbdOptions::default()));
         match result {
             Ok(Err(_)) => {}
@@ -19,5 +21,5 @@ fn fuzz_found_logs_are_handled_cleanly() {
         }
         seen += 1;
     }
-    assert!(seen >= 1);
+    assert!(seen >= 2);
 }

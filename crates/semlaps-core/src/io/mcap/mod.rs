@@ -6,16 +6,17 @@
 //! - [`cdr`]: the CDR decoder; [`ros`]: the ROS 2 messages; [`tf`]: the transform tree;
 //! - [`compressed`]: JPEG / PNG colour and `compressedDepth` PNG depth;
 //! - [`foxglove`]: the Foxglove protobuf schemas, decoded into the same types;
+//! - `index`: the first pass (stamps, camera infos, transforms), chunks in parallel;
 //! - this module: topic choice, pairing, and decoding frames.
 
 pub mod cdr;
 pub mod compressed;
 pub mod foxglove;
+mod index;
 pub mod ros;
+mod stream;
 pub mod tf;
 
-use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Isometry3;
@@ -113,16 +114,10 @@ impl Source {
 
 const DEPTH_ENCODINGS: [&str; 3] = ["16UC1", "32FC1", "mono16"];
 
-fn open(path: &Path) -> Result<mcap::io::MessageReader<BufReader<File>>> {
-    let io = |source| Error::Io { path: path.to_path_buf(), source };
-    let file = File::open(path).map_err(io)?;
-    // A corrupted length must not become a giant allocation: no record (or decompressed
-    // chunk) may exceed 16x the file, within 64 MiB .. 4 GiB.
-    let size = file.metadata().map_err(io)?.len() as usize;
-    let limit = size.saturating_mul(16).clamp(64 << 20, 4 << 30);
-    let options =
-        mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(limit).with_prevalidate_chunk_crcs(true);
-    Ok(mcap::io::MessageReader::new_with_options(BufReader::with_capacity(1 << 20, file), options))
+/// A corrupted length must not become a giant allocation: no record (or decompressed
+/// chunk) may exceed 16x the file, within 64 MiB .. 4 GiB.
+fn limit(file_size: u64) -> usize {
+    (file_size as usize).saturating_mul(16).clamp(64 << 20, 4 << 30)
 }
 
 fn bad(path: &Path, topic: &str, log_time: u64, e: impl std::fmt::Display) -> Error {
@@ -144,7 +139,7 @@ pub struct RgbdLog {
 }
 
 struct Cursor {
-    reader: mcap::io::MessageReader<BufReader<File>>,
+    reader: stream::Messages,
     seen: FxHashMap<String, usize>,
     pending_color: FxHashMap<usize, (Vec<u8>, usize, usize)>,
     pending_depth: FxHashMap<usize, (Vec<f32>, usize, usize)>,
@@ -154,82 +149,7 @@ struct Cursor {
 impl RgbdLog {
     /// Reads the log once for its topics, camera info and poses, and plans the frames.
     pub fn open(path: &Path, options: &RgbdOptions) -> Result<Self> {
-        let mut warnings = Vec::new();
-        let mut images: FxHashMap<String, Vec<ImageMeta>> = FxHashMap::default();
-        let mut infos: FxHashMap<String, ros::CameraInfo> = FxHashMap::default();
-        let mut poses: FxHashMap<String, Vec<ros::Transform>> = FxHashMap::default();
-        let mut tree = tf::TransformTree::new(50_000_000);
-        let mut schemas: FxHashMap<String, String> = FxHashMap::default();
-        for message in open(path)? {
-            let m = match message {
-                Ok(m) => m,
-                Err(e) => {
-                    warnings
-                        .push(format!("{}: stopped reading: {e} (the log is truncated or corrupted)", path.display()));
-                    break;
-                }
-            };
-            let topic = m.channel.topic.clone();
-            let schema = m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
-            schemas.entry(topic.clone()).or_insert_with(|| schema.clone());
-            let err = |e: cdr::CdrError| bad(path, &topic, m.log_time, e);
-            let image_source = if ros::type_is(&schema, "sensor_msgs", "Image") {
-                Some(Source { compressed: false, protobuf: false })
-            } else if ros::type_is(&schema, "sensor_msgs", "CompressedImage") {
-                Some(Source { compressed: true, protobuf: false })
-            } else if schema == "foxglove.RawImage" {
-                Some(Source { compressed: false, protobuf: true })
-            } else if schema == "foxglove.CompressedImage" {
-                Some(Source { compressed: true, protobuf: true })
-            } else {
-                None
-            };
-            if let Some(source) = image_source {
-                let meta = if source.compressed {
-                    let im = source.packed(&m.data).map_err(err)?;
-                    let is_depth = compressed::is_depth(&im.format);
-                    ImageMeta {
-                        stamp: im.header.stamp,
-                        frame_id: im.header.frame_id,
-                        width: 0,
-                        height: 0,
-                        is_depth,
-                        source,
-                    }
-                } else {
-                    let im = source.raw(&m.data).map_err(err)?;
-                    let is_depth = DEPTH_ENCODINGS.contains(&im.encoding.as_str());
-                    let (width, height) = (im.width, im.height);
-                    ImageMeta { stamp: im.header.stamp, frame_id: im.header.frame_id, width, height, is_depth, source }
-                };
-                images.entry(topic.clone()).or_default().push(meta);
-            } else if schema == "foxglove.CameraCalibration" {
-                infos.entry(topic.clone()).or_insert(foxglove::camera_calibration(&m.data).map_err(err)?);
-            } else if schema == "foxglove.FrameTransform" || schema == "foxglove.FrameTransforms" {
-                let ts = if schema.ends_with('s') {
-                    foxglove::frame_transforms(&m.data).map_err(err)?
-                } else {
-                    vec![foxglove::frame_transform(&m.data).map_err(err)?]
-                };
-                for t in ts {
-                    tree.add(&t, topic.ends_with("tf_static"));
-                }
-            } else if ros::type_is(&schema, "sensor_msgs", "CameraInfo") {
-                let info = ros::camera_info(&m.data).map_err(err)?;
-                infos.entry(topic.clone()).or_insert(info);
-            } else if ros::type_is(&schema, "tf2_msgs", "TFMessage") {
-                for t in ros::tf_message(&m.data).map_err(err)? {
-                    tree.add(&t, topic.ends_with("tf_static"));
-                }
-            } else if ros::type_is(&schema, "geometry_msgs", "PoseStamped") {
-                let (header, pose) = ros::pose_stamped(&m.data).map_err(err)?;
-                let t = ros::Transform { header, child_frame_id: String::new(), transform: pose };
-                poses.entry(topic.clone()).or_default().push(t);
-            } else if ros::type_is(&schema, "nav_msgs", "Odometry") {
-                poses.entry(topic.clone()).or_default().push(ros::odometry(&m.data).map_err(err)?);
-            }
-        }
-        tree.finish();
+        let index::Index { images, infos, poses, tree, schemas, mut warnings } = index::index(path)?;
         if schemas.is_empty() {
             let why = warnings.first().cloned().unwrap_or_else(|| "the log holds no messages".into());
             return Err(Error::invalid(why));
@@ -387,7 +307,7 @@ impl RgbdLog {
         }
         if self.cursor.as_ref().is_none_or(|c| c.next > i) {
             self.cursor = Some(Cursor {
-                reader: open(&self.path)?,
+                reader: stream::Messages::open(&self.path)?,
                 seen: FxHashMap::default(),
                 pending_color: FxHashMap::default(),
                 pending_depth: FxHashMap::default(),
@@ -416,8 +336,8 @@ impl RgbdLog {
             let Some(message) = cursor.reader.next() else {
                 return Err(Error::invalid(format!("{}: frame {i} is missing from the log", self.path.display())));
             };
-            let m = message.map_err(|e| Error::invalid(format!("{}: {e}", self.path.display())))?;
-            let topic = &m.channel.topic;
+            let m = message?;
+            let topic = &m.topic;
             if topic != &self.color_topic && topic != &self.depth_topic {
                 continue;
             }
