@@ -5,6 +5,7 @@ as Foxglove protobuf messages (`mcap-protobuf-support`, `foxglove-schemas-protob
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -153,10 +154,12 @@ def write_ros2_log(
                           "transform": _transform(base)}  # fmt: skip
                 w.write_message("/tf", tf, {"transforms": [moving]}, log_time=ns, publish_time=ns)
             header = {"stamp": _stamp(ns), "frame_id": cam}
-            if depth_encoding == "compressedDepth":
-                # image_transport's layout: a 12-byte quantisation header, then a 16-bit PNG (mm).
-                data = bytes(12) + _png(np.round(fr.depth * 1000.0).astype(np.uint16))
-                message = {"header": header, "format": "16UC1; compressedDepth png", "data": data}
+            if depth_encoding.startswith("compressedDepth"):
+                # "compressedDepth[ 32FC1][ rvl]": image_transport's layout, see compressed_depth().
+                fmt = "32FC1" if "32FC1" in depth_encoding else "16UC1"
+                codec = "rvl" if "rvl" in depth_encoding else "png"
+                data = compressed_depth(fr.depth, fmt, codec)
+                message = {"header": header, "format": f"{fmt}; compressedDepth {codec}", "data": data}
                 w.write_message("/camera/depth/image_rect_raw/compressedDepth", packed, message, ns, ns)
             else:
                 depth = _depth_bytes(fr.depth, depth_encoding)
@@ -180,6 +183,72 @@ def write_ros2_log(
                 }, log_time=cns, publish_time=cns)  # fmt: skip
         w.finish()
     return stamps
+
+
+# image_transport's default quantisation of inverse depth for 32FC1 (depth_max 10 m,
+# depth_quantization 100): q = A / depth + B.
+QUANT_A = 100.0 * (100.0 + 1.0)
+QUANT_B = 1.0 - QUANT_A / 10.0
+
+
+def _inverse_depth(depth: np.ndarray) -> np.ndarray:
+    return np.where(depth > 0, np.round(QUANT_A / np.maximum(depth, 1e-6) + QUANT_B), 0).astype(np.uint16)
+
+
+def quantised_depth(depth: np.ndarray) -> np.ndarray:
+    """What a 32FC1 compressedDepth image decodes to: depth through the uint16 quantisation."""
+    q = _inverse_depth(depth)
+    qa, qb = np.float32(QUANT_A), np.float32(QUANT_B)
+    return np.where(q > 0, qa / (q.astype(np.float32) - qb), 0).astype(np.float32)
+
+
+def compressed_depth(depth: np.ndarray, fmt: str, codec: str) -> bytes:
+    """image_transport's compressedDepth payload: a 12-byte header (format int32, A and B
+    float32), then the 16-bit image (mm for 16UC1, quantised inverse depth for 32FC1) as
+    PNG or as RVL (width, height uint32, then the RVL words)."""
+    if fmt == "32FC1":
+        pixels = _inverse_depth(depth)
+        header = struct.pack("<iff", 0, QUANT_A, QUANT_B)
+    else:
+        pixels = np.round(depth * 1000.0).astype(np.uint16)
+        header = bytes(12)
+    if codec == "png":
+        return header + _png(pixels)
+    h, w = pixels.shape
+    return header + struct.pack("<II", w, h) + rvl_encode(pixels.ravel())
+
+
+def rvl_encode(values: np.ndarray) -> bytes:
+    """RVL (Wilson 2017): runs of zeros and non-zeros, lengths and zigzag deltas as
+    variable-length 3-bit groups in nibbles (top bit: more follow), packed 8 to a 32-bit
+    little-endian word, most significant nibble first."""
+    nibbles: list[int] = []
+
+    def vle(value: int) -> None:
+        while True:
+            group, value = value & 7, value >> 3
+            nibbles.append(group | (8 if value else 0))
+            if not value:
+                return
+
+    values = [int(v) for v in values]
+    i, previous = 0, 0
+    while i < len(values):
+        start = i
+        while i < len(values) and values[i] == 0:
+            i += 1
+        vle(i - start)
+        start = i
+        while i < len(values) and values[i] != 0:
+            i += 1
+        vle(i - start)
+        for v in values[start:i]:
+            delta = v - previous
+            vle((delta << 1) ^ (delta >> 31))
+            previous = v
+    nibbles += [0] * (-len(nibbles) % 8)
+    words = [sum(n << (28 - 4 * k) for k, n in enumerate(nibbles[j : j + 8])) for j in range(0, len(nibbles), 8)]
+    return struct.pack(f"<{len(words)}I", *words)
 
 
 def _png(pixels: np.ndarray) -> bytes:

@@ -66,6 +66,25 @@ def test_encodings_padding_compression_and_pose_topics(sequence, tmp_path, kw):
     _same_frames(McapDataset(path), sequence, pose_tol=1e-6)
 
 
+@pytest.mark.parametrize("codec", ["png", "rvl"])
+def test_compressed_depth_16uc1_and_32fc1_as_png_and_rvl(sequence, tmp_path, codec):
+    from mcap_logs import quantised_depth
+
+    path = tmp_path / "mm.mcap"
+    write_ros2_log(path, sequence, depth_encoding=f"compressedDepth {codec}")
+    _same_frames(McapDataset(path), sequence)  # millimetres, lossless: bit-exact
+    path = tmp_path / "inverse.mcap"
+    write_ros2_log(path, sequence, depth_encoding=f"compressedDepth 32FC1 {codec}")
+    ds = McapDataset(path)
+    for i in (0, len(ds) - 1):
+        expected = quantised_depth(sequence[i].depth)
+        np.testing.assert_allclose(ds[i].depth, expected, rtol=1e-6)
+        valid = sequence[i].depth > 0
+        assert (ds[i].depth[~valid] == 0).all() and valid.mean() > 0.5
+        # The quantisation itself: a few mm at a few metres.
+        assert np.abs(ds[i].depth[valid] - sequence[i].depth[valid]).max() < 0.03
+
+
 def test_compressed_colour_and_depth(sequence, tmp_path):
     import io
 

@@ -14,6 +14,11 @@ fuzz_target!(|data: &[u8]| {
         let _ = compressed::decode_color(&im);
         let _ = compressed::decode_depth(&im);
     }
+    // The depth codecs straight on the input (a fuzzer rarely spells out a format string).
+    for format in ["16UC1; compressedDepth rvl", "32FC1; compressedDepth rvl", "32FC1; compressedDepth png"] {
+        let header = ros::Header { stamp: 0, frame_id: String::new() };
+        let _ = compressed::decode_depth(&ros::CompressedImage { header, format: format.into(), data });
+    }
     let _ = ros::camera_info(data);
     let _ = ros::tf_message(data);
     let _ = ros::pose_stamped(data);
