@@ -144,6 +144,10 @@ def test_corrupted_and_wrong_logs_give_clear_errors(log, tmp_path):
         McapDataset(junk)
     with pytest.raises(DatasetError, match="no topic /nope; topics:\n  /camera/color/camera_info"):
         McapDataset(log, color_topic="/nope")
+    # Every topic with its schema and message count (also listed in that error).
+    topics = {t: (s, n) for t, s, n in McapDataset(log).log.topics}
+    assert topics["/camera/depth/image_rect_raw"] == ("sensor_msgs/msg/Image", len(McapDataset(log)))
+    assert topics["/tf_static"][0] == "tf2_msgs/msg/TFMessage"
     # A depth topic asked for as colour: the frame says which encoding it cannot use.
     with pytest.raises(DatasetError, match="unsupported colour encoding 16UC1"):
         McapDataset(log, color_topic="/camera/depth/image_rect_raw")[0]

@@ -69,6 +69,12 @@ impl McapRgbd {
         self.log.warnings.clone()
     }
 
+    /// Every topic of the log as (topic, schema name, message count), sorted by topic.
+    #[getter]
+    fn topics(&self) -> Vec<(String, String, u64)> {
+        self.log.topics.clone()
+    }
+
     /// Depth-image times of the frames, nanoseconds.
     #[getter]
     fn stamps(&self) -> Vec<i64> {

@@ -35,13 +35,18 @@ pub(super) struct Index {
     pub poses: FxHashMap<String, Vec<ros::Transform>>,
     pub tree: tf::TransformTree,
     pub schemas: FxHashMap<String, String>,
+    pub counts: FxHashMap<String, u64>,
     pub warnings: Vec<String>,
 }
 
 impl Index {
     fn add(&mut self, topic: &str, schema: &str, item: Item) {
-        if !self.schemas.contains_key(topic) {
-            self.schemas.insert(topic.to_string(), schema.to_string());
+        match self.counts.get_mut(topic) {
+            Some(n) => *n += 1,
+            None => {
+                self.counts.insert(topic.to_string(), 1);
+                self.schemas.insert(topic.to_string(), schema.to_string());
+            }
         }
         match item {
             Item::Image(meta) => self.images.entry(topic.to_string()).or_default().push(meta),

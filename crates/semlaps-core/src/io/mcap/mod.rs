@@ -132,6 +132,8 @@ pub struct RgbdLog {
     color_source: Source,
     depth_source: Source,
     pub info: ros::CameraInfo,
+    /// Every topic of the log: (topic, schema name, message count), sorted by topic.
+    pub topics: Vec<(String, String, u64)>,
     /// Problems that did not stop reading (a truncated file, frames without a pose).
     pub warnings: Vec<String>,
     plan: Vec<Planned>,
@@ -149,13 +151,16 @@ struct Cursor {
 impl RgbdLog {
     /// Reads the log once for its topics, camera info and poses, and plans the frames.
     pub fn open(path: &Path, options: &RgbdOptions) -> Result<Self> {
-        let index::Index { images, infos, poses, tree, schemas, mut warnings } = index::index(path)?;
+        let index::Index { images, infos, poses, tree, schemas, counts, mut warnings } = index::index(path)?;
         if schemas.is_empty() {
             let why = warnings.first().cloned().unwrap_or_else(|| "the log holds no messages".into());
             return Err(Error::invalid(why));
         }
+        let mut topics: Vec<(String, String, u64)> =
+            schemas.iter().map(|(t, s)| (t.clone(), s.clone(), counts.get(t).copied().unwrap_or(0))).collect();
+        topics.sort();
         let listing = || {
-            let mut all: Vec<String> = schemas.iter().map(|(t, s)| format!("  {t} ({s})")).collect();
+            let mut all: Vec<String> = topics.iter().map(|(t, s, n)| format!("  {t} ({s}, {n} messages)")).collect();
             all.sort();
             all.join("\n")
         };
@@ -282,6 +287,7 @@ impl RgbdLog {
             color_source,
             depth_source,
             info,
+            topics,
             warnings,
             plan,
             cursor: None,
