@@ -10,6 +10,7 @@ import importlib.util
 import json
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ def tree(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_the_tree_reads_back_as_written(tree):
+def test_the_tree_reads_back_as_written(tmp_path, tree):
     assert (tree / "scannetv2_train.txt").read_text().split() == ["scene0000_00"]
     assert (tree / "scannetv2_val.txt").read_text().split() == ["scene0001_00"]
     scene = tree / "scans" / "scene0001_00"
@@ -49,6 +50,14 @@ def test_the_tree_reads_back_as_written(tree):
         assert np.array_equal(frame.labels, nyu40_to_scannet20(rendered.nyu40))
         assert np.abs(frame.color.astype(int) - rendered.color.astype(int)).mean() < 6  # JPEG at twice the size
     assert np.array_equal(dataset[3].depth, truth.render(3).depth_mm.astype(np.float32) / 1000.0)
+    # The label archive unzipped to label-filt/ (as some copies of ScanNet hold it) reads the same.
+    unzipped = tmp_path / "scans" / scene.name
+    unzipped.mkdir(parents=True)
+    (unzipped / f"{scene.name}.sens").symlink_to(scene / f"{scene.name}.sens")
+    with zipfile.ZipFile(scene / f"{scene.name}_2d-label-filt.zip") as z:
+        z.extractall(unzipped)
+    again = SensDataset(unzipped, label_map=tree / "scannetv2-labels.combined.tsv")
+    assert (unzipped / "label-filt").is_dir() and np.array_equal(again[17].labels, dataset[17].labels)
     # Without the label map the raw ids mean nothing: a clear error, not wrong classes.
     (tree / "scannetv2-labels.combined.tsv").rename(tree / "moved.tsv")
     try:
