@@ -243,7 +243,8 @@ fn for_each_message(
                 fed = true;
             }
             LinearReadEvent::Record { opcode, data } => {
-                if let Record::Message { header, data } = mcap::parse_record(opcode, data).map_err(|e| corrupt(&e))? {
+                let record = super::stream::parse_record(opcode, data).map_err(|e| corrupt(&e))?;
+                if let Some(Record::Message { header, data }) = record {
                     f(header.channel_id, header.log_time, &data)?;
                 }
             }

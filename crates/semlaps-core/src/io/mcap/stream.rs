@@ -14,6 +14,16 @@ use rustc_hash::FxHashMap;
 
 use crate::{Error, Result};
 
+/// A record a message stream needs (schema, channel, message), parsed; `None` for any
+/// other record, which is left unparsed (the crate's parsers of some panic on bad input).
+pub(super) fn parse_record(opcode: u8, data: &[u8]) -> mcap::McapResult<Option<Record<'_>>> {
+    if matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+        mcap::parse_record(opcode, data).map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
 /// One message: its channel's topic and schema name, log time and payload.
 pub(super) struct Message {
     pub topic: String,
@@ -59,10 +69,10 @@ impl Messages {
                     self.reader.notify_read(got);
                 }
                 LinearReadEvent::Record { opcode, data } => {
-                    if !matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+                    let Some(record) = parse_record(opcode, data).map_err(|e| invalid(&self.path, &e))? else {
                         continue;
-                    }
-                    match mcap::parse_record(opcode, data).map_err(|e| invalid(&self.path, &e))? {
+                    };
+                    match record {
                         Record::Schema { header, .. } => {
                             self.schemas.insert(header.id, header.name);
                         }
