@@ -290,7 +290,9 @@ def _apply_recipe(parser: argparse.ArgumentParser, args: argparse.Namespace, arg
     if unknown:
         raise CliError(f"{config.source}: {args.command} has no option(s) {', '.join(unknown)}")
     command.set_defaults(**config.options)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.loaded_config = config  # the pipeline settings, for config_from_args
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,6 +43,11 @@ def add_parallel_arguments(p: argparse.ArgumentParser, what: str) -> None:
     )
 
 
+def add_recipe_argument(p: argparse.ArgumentParser) -> None:
+    """--config for the commands that take no pipeline settings, only a recipe."""
+    p.add_argument("--config", default=None, help="a recipe of option defaults (scannet: the paper's settings)")
+
+
 def add_split_arguments(p: argparse.ArgumentParser, *splits: str) -> None:
     """--scans DIR and one --<name>-split FILE (or --split FILE) per split name."""
     p.add_argument("--scans", default=None, help="folder of scene folders (ScanNet's scans/), for the split lists")

@@ -7,7 +7,15 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .cli_common import CliError, add_split_arguments, need_torch, open_datasets, parse_size, split_paths
+from .cli_common import (
+    CliError,
+    add_recipe_argument,
+    add_split_arguments,
+    need_torch,
+    open_datasets,
+    parse_size,
+    split_paths,
+)
 from .datasets import DatasetError
 
 
@@ -181,7 +189,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--workers", type=int, default=0, help="data-loading processes (default 0)")
     p.add_argument("--seed", type=int, default=0, help="default 0")
-    p.add_argument("--config", default=None, help="a recipe of option defaults (scannet: the paper's settings)")
+    add_recipe_argument(p)
     p.set_defaults(func=cmd_train_lpn)
 
     p = sub.add_parser(

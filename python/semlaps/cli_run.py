@@ -21,7 +21,7 @@ def config_from_args(args: argparse.Namespace) -> MapperConfig:
     try:
         cfg = MapperConfig()
         if args.config:
-            config = recipes.load(args.config, args.command, takes_mapper=True)
+            config = getattr(args, "loaded_config", None) or recipes.load(args.config, args.command, True)
             cfg = cfg.updated(config.mapper, config.source)
         overrides = {}
         for item in args.set or []:

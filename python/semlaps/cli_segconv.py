@@ -7,7 +7,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .cli_common import CliError, add_parallel_arguments, add_split_arguments, need_torch, split_paths
+from .cli_common import (
+    CliError,
+    add_parallel_arguments,
+    add_recipe_argument,
+    add_split_arguments,
+    need_torch,
+    split_paths,
+)
 from .datasets import DatasetError
 
 
@@ -141,7 +148,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop this run after N steps (resume later)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--seed", type=int, default=0, help="default 0")
-    p.add_argument("--config", default=None, help="a recipe of option defaults (scannet: the paper's settings)")
+    add_recipe_argument(p)
     p.set_defaults(func=cmd_train_segconv)
 
     p = sub.add_parser(

@@ -34,14 +34,18 @@ def read_split(path: str | Path) -> list[str]:
     return names
 
 
+def scene_folders(scans: str | Path, names: Sequence[str]) -> list[Path]:
+    """The folders of the named scenes under `scans`; all must exist."""
+    scans = Path(scans)
+    missing = [n for n in names if not (scans / n).is_dir()]
+    if missing:
+        raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of the split, e.g. {missing[0]}")
+    return [scans / n for n in names]
+
+
 def split_scenes(scans: str | Path, split: str | Path) -> list[Path]:
     """The scene folders under `scans` that the split list names (all must exist)."""
-    scans = Path(scans)
-    folders = [scans / name for name in read_split(split)]
-    missing = [f.name for f in folders if not f.is_dir()]
-    if missing:
-        raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of {split}, e.g. {missing[0]}")
-    return folders
+    return scene_folders(scans, read_split(split))
 
 
 def open_scene(folder: Path, label_map: Path | None = None):
@@ -112,9 +116,7 @@ def evaluate_split(
     a time or as Ray tasks (`run_scenes`), and returns the summed scores per kind; writes
     `results.json` and `results.csv`."""
     (out / "scenes").mkdir(parents=True, exist_ok=True)
-    missing = [n for n in names if not (scans / n).is_dir()]
-    if missing:
-        raise ValueError(f"{scans}: no folder for {len(missing)} scene(s) of the split, e.g. {missing[0]}")
+    scene_folders(scans, names)
     if jobs > 1 or ray_address is not None:
         config = config.updated({"threads": 1})  # the workers share the cores
     scenes = [(name, (name, scans, out, config, label_map)) for name in names]

@@ -140,6 +140,17 @@ def load_intrinsics(m: np.ndarray, where: str) -> np.ndarray:
         raise DatasetError(str(e)) from e
 
 
+def check_aspect(color_size: tuple[int, int], depth_size: tuple[int, int], where: str, tolerance: float = 0.02):
+    """Refuses colour (width, height) that cannot be resized onto depth: aspect ratios
+    that differ by more than `tolerance`."""
+    (cw, ch), (w, h) = color_size, depth_size
+    if abs((cw / ch) / (w / h) - 1.0) > tolerance:
+        raise DatasetError(
+            f"{where}: colour is {cw}x{ch} but depth is {w}x{h}; their aspect ratios differ, "
+            "so colour cannot be resized onto depth"
+        )
+
+
 def fit_to_depth(color: np.ndarray, depth_shape: tuple[int, int], where: str, tolerance: float = 0.02) -> np.ndarray:
     """Resizes colour to the depth resolution when the sizes differ but the aspect
     ratios agree within `tolerance`; refuses sizes that cannot be reconciled."""
@@ -147,11 +158,7 @@ def fit_to_depth(color: np.ndarray, depth_shape: tuple[int, int], where: str, to
     ch, cw = color.shape[:2]
     if (ch, cw) == (h, w):
         return color
-    if abs((cw / ch) / (w / h) - 1.0) > tolerance:
-        raise DatasetError(
-            f"{where}: colour is {cw}x{ch} but depth is {w}x{h}; their aspect ratios differ, "
-            "so colour cannot be resized onto depth"
-        )
+    check_aspect((cw, ch), (w, h), where, tolerance)
     return np.asarray(Image.fromarray(color).resize((w, h), Image.Resampling.BILINEAR))
 
 
@@ -166,6 +173,7 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "Frame",
+    "check_aspect",
     "check_index",
     "fit_to_depth",
     "iterate",

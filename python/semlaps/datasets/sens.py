@@ -16,14 +16,11 @@ import numpy as np
 
 from .. import _core
 from ..classes import nyu40_to_scannet20
-from .base import DatasetError, Frame, check_index, load_intrinsics, resize_labels
+from .base import DatasetError, Frame, check_aspect, check_index, load_intrinsics, resize_labels
 from .label_map import RawLabelFrames
 
 # Frames decoded together (in parallel, in the core) once reading goes in order.
 READ_AHEAD = 8
-# Colour is resized onto depth when their aspect ratios agree this well (ScanNet's 1296x968
-# and 640x480 differ by 0.4 %).
-ASPECT_TOLERANCE = 0.02
 
 
 class SensDataset:
@@ -49,10 +46,9 @@ class SensDataset:
             warnings.warn(f"{self.path}: skipped {skipped} frame(s) with invalid (inf/NaN) poses", stacklevel=2)
         if not self.frames:
             raise DatasetError(f"{self.path}: no frame with a valid pose")
+        # Colour is resized onto depth in the core.
         (cw, ch), (dw, dh) = self.header["color_size"], self.header["depth_size"]
-        if abs((cw / ch) / (dw / dh) - 1.0) > ASPECT_TOLERANCE:
-            raise DatasetError(f"{self.path}: colour is {cw}x{ch} but depth is {dw}x{dh}; their aspect ratios "
-                               "differ, so colour cannot be resized onto depth")  # fmt: skip
+        check_aspect((cw, ch), (dw, dh), str(self.path))
         self.depth_size = (dw, dh)
         # Only a scene folder named like the stream holds the stream's labels.
         self.labels = RawLabelFrames.find(self.root, label_map) if self.root.name == self.name else None
