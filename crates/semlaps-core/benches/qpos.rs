@@ -1,10 +1,78 @@
 //! Over-segmentation speed on a synthetic room mesh of about 100k vertices: graph
-//! construction, batch QPOS (both merge rules) and Felzenszwalb. Set RAYON_NUM_THREADS=1
-//! for single-threaded figures (only the QPOS clean-up runs in parallel).
+//! construction, batch QPOS (both merge rules) and Felzenszwalb; and incremental QPOS
+//! per key-frame on a room walked through at 320x240 with Kinect noise (every frame
+//! integrated at 2 cm, key-frames every 10). Set RAYON_NUM_THREADS=1 for single-threaded
+//! figures (the clean-ups run in parallel).
+
+use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use semlaps_core::camera::Intrinsics;
+use semlaps_core::map::{MapConfig, VoxelMap};
+use semlaps_core::segment::incremental::IncrementalQpos;
 use semlaps_core::segment::{felzenszwalb, qpos, Graph, MergeRule, QposConfig};
-use semlaps_core::synthetic::{gt_mesh, RoomKind, Scene, SceneConfig};
+use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Scene, SceneConfig};
+
+type Update = (Vec<[i32; 3]>, Vec<[i64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>);
+
+/// The QPOS inputs of every key-frame of a walk, as the pipeline computes them.
+fn key_frame_updates(frames: usize, key_every: usize) -> Vec<Update> {
+    let scene = Scene::generate(7, &SceneConfig::default());
+    let k = Intrinsics::scannet_like(320, 240);
+    let poses = trajectory::walk(&scene, frames, &Default::default());
+    let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+    let mut since = 0;
+    let mut out = Vec::new();
+    for (i, pose) in poses.iter().enumerate() {
+        let r = render::render(&scene, &k, pose);
+        let mm = sensor::apply(sensor::DepthSensor::Kinect, &r.depth, &r.incidence, 320, 1, i as u64).unwrap();
+        let depth: Vec<f32> = mm.iter().map(|&d| d as f32 / 1000.0).collect();
+        map.integrate(&depth, Some(&r.color), &k, pose).unwrap();
+        if i % key_every == 0 {
+            let blocks = map.changed_blocks_and_neighbours(since);
+            since = map.revision();
+            let s = map.surface_in(2.0, &blocks);
+            let f64s = |v: &[[f32; 3]]| v.iter().map(|x| x.map(|c| c as f64)).collect::<Vec<_>>();
+            out.push((blocks, s.voxels.clone(), f64s(&s.centers), f64s(&s.normals)));
+        }
+    }
+    out
+}
+
+fn bench_incremental(c: &mut Criterion) {
+    let updates = key_frame_updates(300, 10);
+    // Replay the first half, then time each later key-frame from the state just before it.
+    let half = updates.len() / 2;
+    let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
+    let mut states = Vec::new();
+    for (i, (b, v, p, n)) in updates.iter().enumerate() {
+        if i >= half {
+            states.push(q.clone());
+        }
+        q.update(b, v, p, n).unwrap();
+    }
+    let voxels: usize = updates[half..].iter().map(|u| u.1.len()).sum::<usize>() / (updates.len() - half);
+    println!(
+        "incremental: {} key-frames timed, {} surface voxels of changed blocks per key-frame, {} segments at the end",
+        updates.len() - half,
+        voxels,
+        q.segment_count()
+    );
+    c.bench_function("incremental qpos per key-frame (320x240, key every 10)", |b| {
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for n in 0..iters as usize {
+                let k = n % states.len();
+                let mut s = states[k].clone();
+                let (bl, v, p, nn) = &updates[half + k];
+                let t = Instant::now();
+                std::hint::black_box(s.update(bl, v, p, nn).unwrap());
+                total += t.elapsed();
+            }
+            total
+        })
+    });
+}
 
 fn bench_qpos(c: &mut Criterion) {
     let scene = Scene::generate(3, &SceneConfig { kind: Some(RoomKind::Office), ceiling: false });
@@ -23,6 +91,6 @@ fn bench_qpos(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(10);
-    targets = bench_qpos
+    targets = bench_qpos, bench_incremental
 }
 criterion_main!(benches);

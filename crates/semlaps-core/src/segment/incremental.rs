@@ -2,7 +2,7 @@
 //! voxels are processed.
 //!
 //! - Voxels that left the surface leave their segment (statistics subtracted); voxels
-//!   that stayed but moved or turned have their statistics replaced.
+//!   that stayed but turned have their statistics replaced.
 //! - New voxels first try to join a segment one of their (26-)neighbours belongs to: the
 //!   cheapest by the clean-up cost C, if C is within `gate` and the segment is still
 //!   below the expected size.
@@ -15,30 +15,145 @@
 //! Segment ids are stable (a segment keeps its id while it has elements) and every update
 //! reports exactly which segments were created, changed and removed. The boundary
 //! clean-up of batch QPOS runs on the segments an update touched.
+//!
+//! Elements live per map block, in the block's voxel order, so a voxel's 26 neighbours are
+//! found in the (at most 27) blocks around its own, resolved once per block, and work is
+//! done block by block.
 
-use std::collections::BTreeSet;
-
-use nalgebra::{Matrix3, Vector3};
-use rustc_hash::{FxHashMap, FxHashSet};
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
-use super::stats::SegmentStats;
-use crate::map::BLOCK_SIDE;
+use super::stats::{CostModel, SegmentStats};
+use crate::map::{voxel_index, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
+type BlockKey = [i32; 3];
 
 /// Normals that turned by less than this (about 2 degrees) do not update their segment.
 const NORMAL_TOLERANCE_COS: f64 = 0.9994;
-type BlockKey = [i32; 3];
+const NONE: u32 = u32::MAX;
+const EMPTY_SLOT: u16 = u16::MAX;
 
 #[derive(Clone, Copy, Debug)]
 struct Element {
+    /// Index of the voxel in its block.
+    local: u16,
+    segment: u32,
     pos: [f64; 3],
     normal: [f64; 3],
-    segment: u32,
 }
+
+/// The surface elements of one map block.
+#[derive(Clone)]
+struct BlockElements {
+    key: BlockKey,
+    /// The blocks around this one (itself in the middle), kept up to date as blocks appear.
+    window: Window,
+    /// Index into `items` of each of the block's voxels, EMPTY_SLOT if not on the surface.
+    slot: [u16; BLOCK_VOXELS],
+    /// Segment of each of the block's voxels (NONE if not on the surface): the neighbour
+    /// lookups, the hot loop, read only this.
+    segment: [u32; BLOCK_VOXELS],
+    items: Vec<Element>,
+}
+
+impl BlockElements {
+    fn new(key: BlockKey) -> Self {
+        BlockElements {
+            key,
+            window: [NO_BLOCK; 27],
+            slot: [EMPTY_SLOT; BLOCK_VOXELS],
+            segment: [NONE; BLOCK_VOXELS],
+            items: Vec::new(),
+        }
+    }
+
+    #[inline]
+    fn get(&self, local: u16) -> Option<&Element> {
+        let s = self.slot[local as usize];
+        (s != EMPTY_SLOT).then(|| &self.items[s as usize])
+    }
+
+    #[inline]
+    fn get_mut(&mut self, local: u16) -> Option<&mut Element> {
+        let s = self.slot[local as usize];
+        (s != EMPTY_SLOT).then(|| &mut self.items[s as usize])
+    }
+
+    /// Moves element `local` to segment `id`; returns its position and normal.
+    fn set_segment(&mut self, local: u16, id: u32) -> ([f64; 3], [f64; 3]) {
+        self.segment[local as usize] = id;
+        let e = self.get_mut(local).expect("an element");
+        e.segment = id;
+        (e.pos, e.normal)
+    }
+
+    /// Moves all elements of segment `from` to segment `to`.
+    fn relabel(&mut self, from: u32, to: u32) {
+        for e in self.items.iter_mut().filter(|e| e.segment == from) {
+            e.segment = to;
+            self.segment[e.local as usize] = to;
+        }
+    }
+
+    fn insert(&mut self, e: Element) {
+        debug_assert_eq!(self.slot[e.local as usize], EMPTY_SLOT);
+        self.slot[e.local as usize] = self.items.len() as u16;
+        self.segment[e.local as usize] = e.segment;
+        self.items.push(e);
+    }
+
+    fn remove(&mut self, local: u16) -> Element {
+        let s = self.slot[local as usize] as usize;
+        self.slot[local as usize] = EMPTY_SLOT;
+        self.segment[local as usize] = NONE;
+        let e = self.items.swap_remove(s);
+        if let Some(moved) = self.items.get(s) {
+            self.slot[moved.local as usize] = s as u16;
+        }
+        e
+    }
+
+    fn voxel(&self, local: u16) -> Voxel {
+        let s = BLOCK_SIDE as i64;
+        let l = local as i64;
+        [self.key[0] as i64 * s + l % s, self.key[1] as i64 * s + (l / s) % s, self.key[2] as i64 * s + l / (s * s)]
+    }
+}
+
+/// A segment: its running sums, and how many of its elements each block holds.
+#[derive(Clone, Debug, Default)]
+struct Segment {
+    stats: SegmentStats,
+    /// (block, elements of this segment in it).
+    blocks: Vec<(u32, u32)>,
+}
+
+impl Segment {
+    fn count_in(&mut self, block: u32, delta: i32) {
+        match self.blocks.iter().position(|b| b.0 == block) {
+            Some(k) => {
+                let n = self.blocks[k].1 as i64 + delta as i64;
+                debug_assert!(n >= 0);
+                if n == 0 {
+                    self.blocks.swap_remove(k);
+                } else {
+                    self.blocks[k].1 = n as u32;
+                }
+            }
+            None => {
+                debug_assert!(delta > 0);
+                self.blocks.push((block, delta as u32));
+            }
+        }
+    }
+}
+
+/// The block slots of the 27 blocks around one block (NO_BLOCK where there is none).
+type Window = [u32; 27];
 
 /// What an update did to the segments.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -48,29 +163,54 @@ pub struct SegmentChanges {
     pub removed: Vec<u32>,
 }
 
+#[derive(Clone)]
 pub struct IncrementalQpos {
     cfg: QposConfig,
     /// Largest clean-up cost at which a new voxel joins an existing segment.
     gate: f64,
-    elements: FxHashMap<Voxel, Element>,
-    by_block: FxHashMap<BlockKey, FxHashSet<Voxel>>,
-    pub(super) segments: FxHashMap<u32, SegmentStats>,
-    pub(super) members: FxHashMap<u32, FxHashSet<Voxel>>,
-    next_id: u32,
+    blocks: Vec<BlockElements>,
+    block_index: FxHashMap<BlockKey, u32>,
+    /// Indexed by segment id; a segment exists while it has elements.
+    segments: Vec<Segment>,
+    live: usize,
+    elements: usize,
 }
 
-fn block_of(v: &Voxel) -> BlockKey {
+fn split(v: &Voxel) -> (BlockKey, u16) {
     let s = BLOCK_SIDE as i64;
-    [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32]
+    let key = [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32];
+    let local = voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize);
+    (key, local as u16)
 }
 
-fn neighbours(v: &Voxel) -> impl Iterator<Item = Voxel> + '_ {
-    (-1..=1i64).flat_map(move |x| {
-        (-1..=1i64).flat_map(move |y| {
-            (-1..=1i64).filter(move |&z| (x, y, z) != (0, 0, 0)).map(move |z| [v[0] + x, v[1] + y, v[2] + z])
-        })
-    })
-}
+/// For each voxel of a block, where its 26 neighbours are: (window index << 16) | voxel
+/// index in that block. A table, so the hot loop does no index arithmetic.
+static NEIGHBOURS: [[u32; 26]; BLOCK_VOXELS] = {
+    let s = BLOCK_SIDE as i32;
+    let mut t = [[0u32; 26]; BLOCK_VOXELS];
+    let mut l = 0;
+    while l < BLOCK_VOXELS {
+        let (x, y, z) = (l as i32 % s, (l as i32 / s) % s, l as i32 / (s * s));
+        let (mut k, mut i) = (0, 0);
+        while i < 27 {
+            if i != 13 {
+                let (nx, ny, nz) = (x + i % 3 - 1, y + (i / 3) % 3 - 1, z + i / 9 - 1);
+                let (bx, by, bz) = (nx.div_euclid(s), ny.div_euclid(s), nz.div_euclid(s));
+                let w = (bx + 1) + 3 * ((by + 1) + 3 * (bz + 1));
+                let n = nx.rem_euclid(s) + s * (ny.rem_euclid(s) + s * nz.rem_euclid(s));
+                t[l][k] = ((w as u32) << 16) | n as u32;
+                k += 1;
+            }
+            i += 1;
+        }
+        l += 1;
+    }
+    t
+};
+
+/// Slot of the empty block that stands for every block not (yet) holding elements, so
+/// neighbour lookups need no branch.
+const NO_BLOCK: u32 = 0;
 
 impl IncrementalQpos {
     pub fn new(cfg: QposConfig, gate: f64) -> Result<Self> {
@@ -81,34 +221,54 @@ impl IncrementalQpos {
         Ok(IncrementalQpos {
             cfg,
             gate,
-            elements: FxHashMap::default(),
-            by_block: FxHashMap::default(),
-            segments: FxHashMap::default(),
-            members: FxHashMap::default(),
-            next_id: 0,
+            blocks: vec![BlockElements::new([i32::MIN; 3])],
+            block_index: FxHashMap::default(),
+            segments: Vec::new(),
+            live: 0,
+            elements: 0,
         })
     }
 
     pub fn segment_count(&self) -> usize {
-        self.segments.len()
+        self.live
     }
 
     pub fn element_count(&self) -> usize {
-        self.elements.len()
+        self.elements
     }
 
     /// Segment of voxel `v`, if it is a surface element.
     pub fn segment_of(&self, v: &Voxel) -> Option<u32> {
-        self.elements.get(v).map(|e| e.segment)
+        let (key, local) = split(v);
+        let b = self.block_index.get(&key)?;
+        self.blocks[*b as usize].get(local).map(|e| e.segment)
     }
 
     pub fn stats(&self, id: u32) -> Option<&SegmentStats> {
-        self.segments.get(&id)
+        self.segments.get(id as usize).map(|s| &s.stats).filter(|s| s.count > 0)
+    }
+
+    /// The ids of all segments, ascending.
+    pub fn segment_ids(&self) -> Vec<u32> {
+        (0..self.segments.len() as u32).filter(|&id| self.segments[id as usize].stats.count > 0).collect()
+    }
+
+    /// The elements of segment `id`, as (block key, voxel index in the block).
+    pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, usize)> + '_ {
+        self.segments.get(id as usize).into_iter().flat_map(move |s| {
+            s.blocks.iter().flat_map(move |&(b, _)| {
+                let blk = &self.blocks[b as usize];
+                blk.items.iter().filter(move |e| e.segment == id).map(move |e| (blk.key, e.local as usize))
+            })
+        })
     }
 
     /// All (voxel, segment) pairs, sorted by voxel.
     pub fn assignments(&self) -> Vec<(Voxel, u32)> {
-        let mut out: Vec<(Voxel, u32)> = self.elements.iter().map(|(v, e)| (*v, e.segment)).collect();
+        let mut out: Vec<(Voxel, u32)> = Vec::with_capacity(self.elements);
+        for b in &self.blocks {
+            out.extend(b.items.iter().map(|e| (b.voxel(e.local), e.segment)));
+        }
         out.sort_unstable();
         out
     }
@@ -121,10 +281,63 @@ impl IncrementalQpos {
     }
 
     fn cost(&self, stats: &SegmentStats, p: &[f64; 3], n: &[f64; 3]) -> f64 {
-        let inv =
-            (stats.covariance() + Matrix3::identity() * self.cfg.eps).try_inverse().unwrap_or_else(Matrix3::zeros);
-        let d = Vector3::from(*p) - stats.mean();
-        (d.transpose() * inv * d)[0] + self.cfg.nu * (1.0 - Vector3::from(*n).dot(&stats.normal()).abs())
+        stats.cost_model(self.cfg.eps, self.cfg.nu).cost(p, n)
+    }
+
+    /// The segments other than `exclude` of the elements among the 26 neighbours of voxel
+    /// `local` of block `b`, ascending and without repeats, into `out`.
+    #[inline]
+    fn neighbour_segments(&self, b: u32, local: u16, exclude: u32, out: &mut Vec<u32>) {
+        out.clear();
+        let blk = &self.blocks[b as usize];
+        for &n in &NEIGHBOURS[local as usize] {
+            let nb = blk.window[(n >> 16) as usize];
+            let id = self.blocks[nb as usize].segment[(n & 0xffff) as usize];
+            if id != NONE && id != exclude && !out.contains(&id) {
+                out.push(id);
+            }
+        }
+        out.sort_unstable();
+    }
+
+    fn block_slot(&mut self, key: BlockKey) -> u32 {
+        if let Some(&b) = self.block_index.get(&key) {
+            return b;
+        }
+        let b = self.blocks.len() as u32;
+        let mut blk = BlockElements::new(key);
+        for k in 0..27 {
+            let o = [(k % 3) as i32 - 1, ((k / 3) % 3) as i32 - 1, (k / 9) as i32 - 1];
+            let other = if k == 13 {
+                Some(b)
+            } else {
+                self.block_index.get(&[key[0] + o[0], key[1] + o[1], key[2] + o[2]]).copied()
+            };
+            if let Some(n) = other {
+                blk.window[k] = n;
+                if n != b {
+                    // This block sits at the mirrored offset of the other's window.
+                    self.blocks[n as usize].window[26 - k] = b;
+                }
+            }
+        }
+        self.blocks.push(blk);
+        self.block_index.insert(key, b);
+        b
+    }
+
+    fn new_segment(&mut self) -> u32 {
+        self.segments.push(Segment::default());
+        (self.segments.len() - 1) as u32
+    }
+
+    /// Adds element (block `b`, voxel `local`) to segment `id`.
+    fn add_element(&mut self, b: u32, local: u16, pos: [f64; 3], normal: [f64; 3], id: u32) {
+        self.blocks[b as usize].insert(Element { local, segment: id, pos, normal });
+        let seg = &mut self.segments[id as usize];
+        seg.stats.add(&pos, &normal);
+        seg.count_in(b, 1);
+        self.elements += 1;
     }
 
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
@@ -139,100 +352,129 @@ impl IncrementalQpos {
         if centers.len() != voxels.len() || normals.len() != voxels.len() {
             return Err(Error::invalid("voxels, centers and normals must have one row per voxel"));
         }
-        let block_set: FxHashSet<BlockKey> = blocks.iter().copied().collect();
-        let mut incoming: FxHashMap<Voxel, usize> = FxHashMap::default();
+        // The incoming voxels by changed block, checked before anything changes.
+        let mut sorted_blocks: Vec<BlockKey> = blocks.to_vec();
+        sorted_blocks.sort_unstable();
+        sorted_blocks.dedup();
+        let position: FxHashMap<BlockKey, usize> = sorted_blocks.iter().enumerate().map(|(i, b)| (*b, i)).collect();
+        let mut incoming: Vec<Vec<(u16, u32)>> = vec![Vec::new(); sorted_blocks.len()];
         for (i, v) in voxels.iter().enumerate() {
-            if !block_set.contains(&block_of(v)) {
+            let (key, local) = split(v);
+            let Some(&p) = position.get(&key) else {
                 return Err(Error::invalid(format!("voxel {v:?} lies outside the changed blocks")));
-            }
+            };
             if centers[i].iter().chain(&normals[i]).any(|x| !x.is_finite()) {
                 return Err(Error::invalid(format!("voxel {v:?} has a non-finite centre or normal")));
             }
-            if incoming.insert(*v, i).is_some() {
-                return Err(Error::invalid(format!("voxel {v:?} is listed twice")));
+            incoming[p].push((local, i as u32));
+        }
+        for list in &mut incoming {
+            list.sort_unstable();
+            if let Some(w) = list.windows(2).find(|w| w[0].0 == w[1].0) {
+                return Err(Error::invalid(format!("voxel {:?} is listed twice", voxels[w[0].1 as usize])));
             }
         }
+
         // Statistics of every segment as it was before this update first touched it.
         let mut before: FxHashMap<u32, SegmentStats> = FxHashMap::default();
-        let touch = |before: &mut FxHashMap<u32, SegmentStats>, segments: &FxHashMap<u32, SegmentStats>, id: u32| {
-            if let Some(st) = segments.get(&id) {
-                before.entry(id).or_insert(*st);
+        let touch = |before: &mut FxHashMap<u32, SegmentStats>, segments: &[Segment], id: u32| {
+            if let Some(s) = segments.get(id as usize) {
+                before.entry(id).or_insert(s.stats);
             }
         };
 
-        // 1. Elements of the changed blocks that left the surface, or moved.
-        let mut sorted_blocks: Vec<BlockKey> = block_set.iter().copied().collect();
-        sorted_blocks.sort_unstable();
-        for b in &sorted_blocks {
-            let Some(old) = self.by_block.get(b) else { continue };
-            let mut old: Vec<Voxel> = old.iter().copied().collect();
-            old.sort_unstable();
-            for v in old {
-                let e = self.elements[&v];
-                if let Some(&i) = incoming.get(&v) {
-                    // Every integration nudges the normals of all voxels in view; below
-                    // the tolerance the element (and so its segment) is left as it was.
-                    let n = &normals[i];
-                    let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
-                    if centers[i] == e.pos && cos >= NORMAL_TOLERANCE_COS {
-                        continue;
+        // 1. Elements of the changed blocks that left the surface, or turned; and the new
+        //    voxels, in (block, voxel) order.
+        let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
+        let mut wanted = vec![NONE; BLOCK_VOXELS];
+        for (key, list) in sorted_blocks.iter().zip(&incoming) {
+            let existing = self.block_index.get(key).copied();
+            if existing.is_none() && list.is_empty() {
+                continue;
+            }
+            let b = self.block_slot(*key);
+            for &(local, i) in list {
+                wanted[local as usize] = i;
+            }
+            if existing.is_some() {
+                let mut old: Vec<u16> = self.blocks[b as usize].items.iter().map(|e| e.local).collect();
+                old.sort_unstable();
+                for local in old {
+                    let e = *self.blocks[b as usize].get(local).expect("listed element");
+                    let i = wanted[local as usize];
+                    if i != NONE {
+                        // Every integration nudges the normals of all voxels in view; below
+                        // the tolerance the element (and so its segment) is left as it was.
+                        let (c, n) = (&centers[i as usize], &normals[i as usize]);
+                        let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
+                        if *c == e.pos && cos >= NORMAL_TOLERANCE_COS {
+                            continue;
+                        }
                     }
-                }
-                touch(&mut before, &self.segments, e.segment);
-                let st = self.segments.get_mut(&e.segment).expect("element's segment exists");
-                st.remove(&e.pos, &e.normal);
-                match incoming.get(&v) {
-                    Some(&i) => {
-                        st.add(&centers[i], &normals[i]);
-                        self.elements.insert(v, Element { pos: centers[i], normal: normals[i], segment: e.segment });
-                    }
-                    None => {
-                        self.elements.remove(&v);
-                        self.by_block.get_mut(b).expect("block listed").remove(&v);
-                        self.members.get_mut(&e.segment).expect("segment has members").remove(&v);
+                    touch(&mut before, &self.segments, e.segment);
+                    let seg = &mut self.segments[e.segment as usize];
+                    seg.stats.remove(&e.pos, &e.normal);
+                    if i != NONE {
+                        let (c, n) = (centers[i as usize], normals[i as usize]);
+                        seg.stats.add(&c, &n);
+                        let el = self.blocks[b as usize].get_mut(local).expect("listed element");
+                        el.pos = c;
+                        el.normal = n;
+                    } else {
+                        seg.count_in(b, -1);
+                        self.blocks[b as usize].remove(local);
+                        self.elements -= 1;
                     }
                 }
             }
+            for &(local, i) in list {
+                if self.blocks[b as usize].get(local).is_none() {
+                    fresh.push((b, local, i));
+                }
+                wanted[local as usize] = NONE;
+            }
         }
 
+        // New voxels are taken in global (x, y, z) order: growing segments sweep across
+        // block borders. Block by block grew blocky segments (OSE 1.7 -> 2.7 % on the
+        // qpos bench).
+        fresh.sort_by_key(|&(b, l, _)| self.blocks[b as usize].voxel(l));
         // 2. New voxels join a bordering segment when cheap enough.
-        let mut fresh: Vec<Voxel> = incoming.keys().filter(|v| !self.elements.contains_key(*v)).copied().collect();
-        fresh.sort_unstable();
-        let mut rest = Vec::new();
-        for v in fresh {
-            let i = incoming[&v];
-            let candidates: BTreeSet<u32> =
-                neighbours(&v).filter_map(|n| self.elements.get(&n).map(|e| e.segment)).collect();
+        let mut rest: Vec<(u32, u16, u32)> = Vec::new();
+        let mut candidates = Vec::new();
+        for (b, local, i) in fresh {
+            self.neighbour_segments(b, local, NONE, &mut candidates);
+            let (c, n) = (&centers[i as usize], &normals[i as usize]);
             let mut best: Option<(f64, u32)> = None;
-            for id in candidates {
-                let st = &self.segments[&id];
+            for &id in &candidates {
+                let st = &self.segments[id as usize].stats;
                 if st.count == 0 || !self.accepts_growth(st.count) {
                     continue;
                 }
-                let c = self.cost(st, &centers[i], &normals[i]);
-                if c <= self.gate && best.is_none_or(|(bc, _)| c < bc) {
-                    best = Some((c, id));
+                let cost = self.cost(st, c, n);
+                if cost <= self.gate && best.is_none_or(|(bc, _)| cost < bc) {
+                    best = Some((cost, id));
                 }
             }
             match best {
                 Some((_, id)) => {
                     touch(&mut before, &self.segments, id);
-                    self.segments.get_mut(&id).expect("candidate exists").add(&centers[i], &normals[i]);
-                    self.insert(v, centers[i], normals[i], id);
+                    self.add_element(b, local, *c, *n, id);
                 }
-                None => rest.push(v),
+                None => rest.push((b, local, i)),
             }
         }
 
         // 3. The rest: grouped among themselves, each group a new segment (or, if too
         //    small, absorbed by the cheapest bordering segment).
         let mut created = Vec::new();
+        let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         if !rest.is_empty() {
-            let idx: Vec<usize> = rest.iter().map(|v| incoming[v]).collect();
+            let rest_voxels: Vec<Voxel> = rest.iter().map(|&(b, l, _)| self.blocks[b as usize].voxel(l)).collect();
             let graph = Graph::from_voxels(
-                &rest,
-                &idx.iter().map(|&i| centers[i]).collect::<Vec<_>>(),
-                &idx.iter().map(|&i| normals[i]).collect::<Vec<_>>(),
+                &rest_voxels,
+                &rest.iter().map(|r| centers[r.2 as usize]).collect::<Vec<_>>(),
+                &rest.iter().map(|r| normals[r.2 as usize]).collect::<Vec<_>>(),
                 26,
             )?;
             let groups = merge_by_size(&graph, &graph.sorted_edges(), &self.cfg);
@@ -241,19 +483,21 @@ impl IncrementalQpos {
             for (k, &g) in groups.iter().enumerate() {
                 members[g as usize].push(k);
             }
-            let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32) as usize;
             for group in members {
                 let mut target = None;
-                if group.len() < min_size {
+                if group.len() < min_size as usize {
                     let mut best: Option<(f64, u32)> = None;
                     for &k in &group {
-                        let i = idx[k];
-                        for n in neighbours(&rest[k]) {
-                            if let Some(e) = self.elements.get(&n) {
-                                let c = self.cost(&self.segments[&e.segment], &centers[i], &normals[i]);
-                                if best.is_none_or(|(bc, bid)| c < bc || (c == bc && e.segment < bid)) {
-                                    best = Some((c, e.segment));
-                                }
+                        let (b, local, i) = rest[k];
+                        self.neighbour_segments(b, local, NONE, &mut candidates);
+                        for &id in &candidates {
+                            let c = self.cost(
+                                &self.segments[id as usize].stats,
+                                &centers[i as usize],
+                                &normals[i as usize],
+                            );
+                            if best.is_none_or(|(bc, bid)| c < bc || (c == bc && id < bid)) {
+                                best = Some((c, id));
                             }
                         }
                     }
@@ -265,17 +509,14 @@ impl IncrementalQpos {
                         id
                     }
                     None => {
-                        let id = self.next_id;
-                        self.next_id += 1;
-                        self.segments.insert(id, SegmentStats::default());
+                        let id = self.new_segment();
                         created.push(id);
                         id
                     }
                 };
                 for &k in &group {
-                    let i = idx[k];
-                    self.segments.get_mut(&id).expect("segment exists").add(&centers[i], &normals[i]);
-                    self.insert(rest[k], centers[i], normals[i], id);
+                    let (b, local, i) = rest[k];
+                    self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
             }
         }
@@ -283,35 +524,33 @@ impl IncrementalQpos {
         // 4. Segments left below the minimum size join the bordering segment they fit best
         //    (by the cost of their centroid and normal), when it is within the gate and the
         //    union stays below 1.5 times the expected size.
-        let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         let mut small: Vec<u32> = created
             .iter()
             .chain(before.keys())
             .copied()
-            .filter(|id| self.segments.get(id).is_some_and(|s| s.count > 0 && s.count < min_size))
+            .filter(|&id| self.stats(id).is_some_and(|s| s.count < min_size))
             .collect();
         small.sort_unstable();
         small.dedup();
         for id in small {
-            let Some(st) = self.segments.get(&id).copied() else { continue };
-            if st.count == 0 || st.count >= min_size {
+            let Some(st) = self.stats(id).copied() else { continue };
+            if st.count >= min_size {
                 continue;
             }
-            let mut bordering: BTreeSet<u32> = BTreeSet::new();
-            for v in &self.members[&id] {
-                for n in neighbours(v) {
-                    if let Some(e) = self.elements.get(&n) {
-                        if e.segment != id {
-                            bordering.insert(e.segment);
-                        }
-                    }
+            let mut bordering: Vec<u32> = Vec::new();
+            for &(b, _) in &self.segments[id as usize].blocks {
+                for e in self.blocks[b as usize].items.iter().filter(|e| e.segment == id) {
+                    self.neighbour_segments(b, e.local, id, &mut candidates);
+                    bordering.extend(&candidates);
                 }
             }
+            bordering.sort_unstable();
+            bordering.dedup();
             let centroid: [f64; 3] = st.mean().into();
             let normal: [f64; 3] = st.normal().into();
             let mut best: Option<(f64, u32)> = None;
             for other in bordering {
-                let os = &self.segments[&other];
+                let os = &self.segments[other as usize].stats;
                 if (os.count + st.count) as f64 > 1.5 * self.cfg.expected_size {
                     continue;
                 }
@@ -323,14 +562,14 @@ impl IncrementalQpos {
             let Some((_, target)) = best else { continue };
             touch(&mut before, &self.segments, target);
             touch(&mut before, &self.segments, id);
-            let moved: Vec<Voxel> = self.members.remove(&id).expect("members").into_iter().collect();
-            for v in &moved {
-                self.elements.get_mut(v).expect("member is an element").segment = target;
+            let moved = std::mem::take(&mut self.segments[id as usize]);
+            for &(b, n) in &moved.blocks {
+                self.blocks[b as usize].relabel(id, target);
+                self.segments[target as usize].count_in(b, n as i32);
             }
-            self.members.get_mut(&target).expect("target members").extend(moved);
-            self.segments.get_mut(&target).expect("target").merge(&st);
-            *self.segments.get_mut(&id).expect("small") = SegmentStats::default();
+            self.segments[target as usize].stats.merge(&moved.stats);
         }
+
         // 5. Boundary clean-up on the touched segments, as in batch QPOS: elements of
         //    segments of at least the expected size move to the bordering segment (or stay)
         //    by the lowest cost, judged against the statistics before the moves.
@@ -338,52 +577,66 @@ impl IncrementalQpos {
             let mut ids: Vec<u32> = created.iter().chain(before.keys()).copied().collect();
             ids.sort_unstable();
             ids.dedup();
-            let snapshot: FxHashMap<u32, SegmentStats> = self.segments.clone();
-            let mut moves: Vec<(Voxel, u32, u32)> = Vec::new();
-            for id in ids {
-                let Some(st) = snapshot.get(&id) else { continue };
-                if (st.count as f64) < self.cfg.expected_size {
-                    continue;
-                }
-                let mut mine: Vec<Voxel> = self.members[&id].iter().copied().collect();
-                mine.sort_unstable();
-                for v in mine {
-                    let e = self.elements[&v];
-                    let mut best = (self.cost(st, &e.pos, &e.normal), id);
-                    let bordering: BTreeSet<u32> = neighbours(&v)
-                        .filter_map(|n| self.elements.get(&n).map(|o| o.segment))
-                        .filter(|&o| o != id)
-                        .collect();
-                    for other in bordering {
-                        let c = self.cost(&snapshot[&other], &e.pos, &e.normal);
-                        if c < best.0 {
-                            best = (c, other);
+            ids.retain(|&id| self.stats(id).is_some_and(|s| s.count as f64 >= self.cfg.expected_size));
+            let models: Vec<Option<CostModel>> = self
+                .segments
+                .par_iter()
+                .map(|s| (s.stats.count > 0).then(|| s.stats.cost_model(self.cfg.eps, self.cfg.nu)))
+                .collect();
+            // Block by block (in key order), so that the blocks around each are read once.
+            let mut cleaned = vec![false; self.segments.len()];
+            let mut blocks: Vec<u32> = Vec::new();
+            for &id in &ids {
+                cleaned[id as usize] = true;
+                blocks.extend(self.segments[id as usize].blocks.iter().map(|b| b.0));
+            }
+            blocks.sort_unstable_by_key(|&b| self.blocks[b as usize].key);
+            blocks.dedup();
+            let moves: Vec<(u32, u16, u32, u32)> = blocks
+                .par_iter()
+                .flat_map_iter(|&b| {
+                    let mut out = Vec::new();
+                    let mut bordering = Vec::new();
+                    for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
+                        let id = e.segment;
+                        self.neighbour_segments(b, e.local, id, &mut bordering);
+                        if bordering.is_empty() {
+                            continue; // interior element
+                        }
+                        let own = models[id as usize].expect("cleaned segment exists");
+                        let mut best = (own.cost(&e.pos, &e.normal), id);
+                        for &other in &bordering {
+                            let m = models[other as usize].expect("element's segment exists");
+                            let c = m.cost(&e.pos, &e.normal);
+                            if c < best.0 {
+                                best = (c, other);
+                            }
+                        }
+                        if best.1 != id {
+                            out.push((b, e.local, id, best.1));
                         }
                     }
-                    if best.1 != id {
-                        moves.push((v, id, best.1));
-                    }
-                }
-            }
-            for (v, from, to) in moves {
-                let e = self.elements[&v];
+                    out
+                })
+                .collect();
+            for (b, local, from, to) in moves {
                 touch(&mut before, &self.segments, from);
                 touch(&mut before, &self.segments, to);
-                self.segments.get_mut(&from).expect("from").remove(&e.pos, &e.normal);
-                self.segments.get_mut(&to).expect("to").add(&e.pos, &e.normal);
-                self.members.get_mut(&from).expect("from members").remove(&v);
-                self.members.get_mut(&to).expect("to members").insert(v);
-                self.elements.get_mut(&v).expect("element").segment = to;
+                let (p, n) = self.blocks[b as usize].set_segment(local, to);
+                let f = &mut self.segments[from as usize];
+                f.stats.remove(&p, &n);
+                f.count_in(b, -1);
+                let t = &mut self.segments[to as usize];
+                t.stats.add(&p, &n);
+                t.count_in(b, 1);
             }
         }
 
         // Segments created and emptied within this update never existed for the caller.
-        created.retain(|id| {
-            let alive = self.segments.get(id).is_some_and(|s| s.count > 0);
+        created.retain(|&id| {
+            let alive = self.segments[id as usize].stats.count > 0;
             if !alive {
-                self.segments.remove(id);
-                self.members.remove(id);
-                before.remove(id);
+                before.remove(&id);
             }
             alive
         });
@@ -393,22 +646,18 @@ impl IncrementalQpos {
         let mut ids: Vec<u32> = before.keys().copied().collect();
         ids.sort_unstable();
         for id in ids {
-            let now = self.segments[&id];
+            let now = self.segments[id as usize].stats;
             if now.count == 0 {
-                self.segments.remove(&id);
-                self.members.remove(&id);
-                changes.removed.push(id);
+                if before[&id].count > 0 {
+                    changes.removed.push(id);
+                }
+                self.segments[id as usize] = Segment::default();
             } else if now != before[&id] && !changes.created.contains(&id) {
                 changes.changed.push(id);
             }
         }
+        self.live = self.live + changes.created.len() - changes.removed.len();
         Ok(changes)
-    }
-
-    fn insert(&mut self, v: Voxel, pos: [f64; 3], normal: [f64; 3], segment: u32) {
-        self.elements.insert(v, Element { pos, normal, segment });
-        self.by_block.entry(block_of(&v)).or_default().insert(v);
-        self.members.entry(segment).or_default().insert(v);
     }
 }
 
@@ -424,7 +673,7 @@ mod tests {
     }
 
     fn blocks_of(vox: &[Voxel]) -> Vec<BlockKey> {
-        let mut b: Vec<BlockKey> = vox.iter().map(block_of).collect();
+        let mut b: Vec<BlockKey> = vox.iter().map(|v| split(v).0).collect();
         b.sort_unstable();
         b.dedup();
         b
@@ -442,7 +691,7 @@ mod tests {
         blocks.extend(blocks_of(&v1));
         blocks.sort_unstable();
         blocks.dedup();
-        let before: Vec<u32> = q.segments.keys().copied().collect();
+        let before: Vec<u32> = q.segment_ids();
         let ch = q.update(&blocks, &v2, &c2, &n2).unwrap();
         assert_eq!(q.element_count(), v2.len());
         for id in &ch.removed {
@@ -450,8 +699,9 @@ mod tests {
         }
         // Every segment's running sums equal a recomputation from its elements.
         let mut fresh: FxHashMap<u32, SegmentStats> = FxHashMap::default();
-        for e in q.elements.values() {
-            fresh.entry(e.segment).or_default().add(&e.pos, &e.normal);
+        let at: FxHashMap<Voxel, usize> = v2.iter().enumerate().map(|(i, v)| (*v, i)).collect();
+        for (v, id) in q.assignments() {
+            fresh.entry(id).or_default().add(&c2[at[&v]], &n2[at[&v]]);
         }
         assert_eq!(fresh.len(), q.segment_count());
         for (id, st) in &fresh {
@@ -461,5 +711,113 @@ mod tests {
         let ch = q.update(&blocks, &v2, &c2, &n2).unwrap();
         assert_eq!(ch, SegmentChanges::default());
         assert!(q.update(&[[0, 0, 0]], &[[100, 0, 0]], &[[0.0; 3]], &[[0.0, 0.0, 1.0]]).is_err());
+    }
+}
+
+#[cfg(test)]
+mod storage_tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use std::collections::{BTreeSet, HashMap};
+
+    /// Everything the per-block storage keeps, checked against a plain recomputation.
+    fn check(q: &IncrementalQpos, truth: &HashMap<Voxel, ([f64; 3], [f64; 3])>) {
+        let assigned: HashMap<Voxel, u32> = q.assignments().into_iter().collect();
+        assert_eq!(assigned.len(), truth.len());
+        assert_eq!(q.element_count(), truth.len());
+        let mut counts: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut fresh: HashMap<u32, SegmentStats> = HashMap::new();
+        for (b, blk) in q.blocks.iter().enumerate() {
+            if b as u32 != NO_BLOCK {
+                assert_eq!(q.block_index[&blk.key], b as u32);
+            }
+            for (k, &w) in blk.window.iter().enumerate().filter(|_| b as u32 != NO_BLOCK) {
+                let o = [(k % 3) as i32 - 1, ((k / 3) % 3) as i32 - 1, (k / 9) as i32 - 1];
+                let key = [blk.key[0] + o[0], blk.key[1] + o[1], blk.key[2] + o[2]];
+                assert_eq!(w, q.block_index.get(&key).copied().unwrap_or(NO_BLOCK), "window of {:?}", blk.key);
+            }
+            for local in 0..BLOCK_VOXELS as u16 {
+                match blk.get(local) {
+                    Some(e) => {
+                        assert_eq!(e.local, local);
+                        assert_eq!(blk.segment[local as usize], e.segment);
+                        let v = blk.voxel(local);
+                        assert_eq!(assigned[&v], e.segment);
+                        assert_eq!(truth[&v], (e.pos, e.normal));
+                        *counts.entry((e.segment, b as u32)).or_default() += 1;
+                        fresh.entry(e.segment).or_default().add(&e.pos, &e.normal);
+                    }
+                    None => assert_eq!(blk.segment[local as usize], NONE),
+                }
+            }
+        }
+        assert_eq!(q.segment_ids(), fresh.keys().copied().collect::<BTreeSet<_>>().into_iter().collect::<Vec<_>>());
+        assert_eq!(q.segment_count(), fresh.len());
+        for (id, st) in &fresh {
+            assert!(st.approx_eq(q.stats(*id).unwrap(), 1e-9), "segment {id}");
+            let mut listed: Vec<(u32, u32)> = q.segments[*id as usize].blocks.clone();
+            listed.sort_unstable();
+            let mut want: Vec<(u32, u32)> =
+                counts.iter().filter(|((s, _), _)| s == id).map(|((_, b), n)| (*b, *n)).collect();
+            want.sort_unstable();
+            assert_eq!(listed, want, "blocks of segment {id}");
+        }
+        // Neighbour lookups agree with the 26 neighbours of the plain assignment.
+        let mut out = Vec::new();
+        for (v, id) in &assigned {
+            let (key, local) = split(v);
+            q.neighbour_segments(q.block_index[&key], local, *id, &mut out);
+            let mut want: Vec<u32> = (-1..=1i64)
+                .flat_map(|x| (-1..=1i64).flat_map(move |y| (-1..=1i64).map(move |z| [v[0] + x, v[1] + y, v[2] + z])))
+                .filter_map(|n| assigned.get(&n).copied())
+                .filter(|s| s != id)
+                .collect();
+            want.sort_unstable();
+            want.dedup();
+            assert_eq!(out, want, "neighbours of {v:?}");
+        }
+    }
+
+    #[test]
+    fn block_storage_stays_consistent_through_random_updates() {
+        // A bumpy sheet around the origin (negative coordinates, many blocks), redrawn a
+        // little differently each update: voxels leave, arrive and turn.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let mut q = IncrementalQpos::new(QposConfig { expected_size: 20.0, ..Default::default() }, 9.0).unwrap();
+        let mut truth: HashMap<Voxel, ([f64; 3], [f64; 3])> = HashMap::new();
+        for step in 0..12 {
+            let (x0, x1) = (-20 + step, 4 + 2 * step);
+            let mut voxels = Vec::new();
+            let mut now = HashMap::new();
+            for x in x0..x1 {
+                for y in -12..12i64 {
+                    let z = ((x as f64 * 0.3).sin() * 3.0 + rng.random_range(-0.6..0.6)).round() as i64;
+                    let v = [x, y, z];
+                    let t = rng.random_range(-0.2..0.2f64);
+                    let n = [t.sin(), 0.0, t.cos()];
+                    let p = [x as f64 * 0.02, y as f64 * 0.02, z as f64 * 0.02];
+                    if now.insert(v, (p, n)).is_none() {
+                        voxels.push(v);
+                    }
+                }
+            }
+            let mut blocks: BTreeSet<BlockKey> = now.keys().chain(truth.keys()).map(|v| split(v).0).collect();
+            blocks.insert([40, 40, 40]); // a changed block with nothing in it
+            let blocks: Vec<BlockKey> = blocks.into_iter().collect();
+            let c: Vec<[f64; 3]> = voxels.iter().map(|v| now[v].0).collect();
+            let n: Vec<[f64; 3]> = voxels.iter().map(|v| now[v].1).collect();
+            q.update(&blocks, &voxels, &c, &n).unwrap();
+            // Elements whose normal turned by less than the tolerance keep their old one.
+            for (v, (p, nn)) in &now {
+                let keep = truth.get(v).filter(|(op, on)| {
+                    op == p && on[0] * nn[0] + on[1] * nn[1] + on[2] * nn[2] >= NORMAL_TOLERANCE_COS
+                });
+                if keep.is_none() {
+                    truth.insert(*v, (*p, *nn));
+                }
+            }
+            truth.retain(|v, _| now.contains_key(v));
+            check(&q, &truth);
+        }
     }
 }

@@ -14,8 +14,7 @@ impl IncrementalQpos {
     /// The segment ids (ascending) and their table, rows in that order; `knn` holds row
     /// indices and `adjacency` is left empty. Fewer than `k` segments is an error.
     pub fn table(&self, map: &VoxelMap, k: usize) -> Result<(Vec<u32>, SegmentTable)> {
-        let mut ids: Vec<u32> = self.segments.keys().copied().collect();
-        ids.sort_unstable();
+        let ids = self.segment_ids();
         if k == 0 || k > ids.len() {
             return Err(Error::invalid(format!("k = {k} neighbours asked for, but there are {} segments", ids.len())));
         }
@@ -25,9 +24,9 @@ impl IncrementalQpos {
             .map(|id| {
                 let mut colour = [0.0f64; 3];
                 let mut probs = vec![0.0f64; c];
-                let members = &self.members[id];
-                for v in members {
-                    let (key, i) = VoxelMap::locate(*v);
+                let mut n = 0usize;
+                for (key, i) in self.members(*id) {
+                    n += 1;
                     if let Some(b) = map.block(&key) {
                         for (acc, x) in colour.iter_mut().zip(b.color[i]) {
                             *acc += x as f64;
@@ -38,13 +37,13 @@ impl IncrementalQpos {
                         }
                     }
                 }
-                let n = members.len().max(1) as f64;
+                let n = n.max(1) as f64;
                 (colour.map(|x| x / n), probs.into_iter().map(|x| x / n).collect::<Vec<f64>>())
             })
             .collect();
         let mut t = SegmentTable { classes: c, k, ..Default::default() };
         for (id, (colour, probs)) in ids.iter().zip(rows) {
-            let s = &self.segments[id];
+            let s = self.stats(*id).expect("listed segment");
             t.counts.push(s.count);
             t.centroids.push(s.mean().into());
             let cov = s.covariance();

@@ -16,7 +16,6 @@
 //!
 //! Deterministic for a given graph and configuration.
 
-use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::stats::SegmentStats;
@@ -129,12 +128,7 @@ fn stats_of(graph: &Graph, labels: &[u32]) -> Vec<SegmentStats> {
 
 fn cleanup(graph: &Graph, labels: &[u32], cfg: &QposConfig) -> Vec<u32> {
     let stats = stats_of(graph, labels);
-    let centres: Vec<[f64; 3]> = stats.iter().map(|s| s.mean().into()).collect();
-    let inverse: Vec<Matrix3<f64>> = stats
-        .iter()
-        .map(|s| (s.covariance() + Matrix3::identity() * cfg.eps).try_inverse().unwrap_or_else(Matrix3::zeros))
-        .collect();
-    let normals: Vec<Vector3<f64>> = stats.iter().map(|s| s.normal()).collect();
+    let models: Vec<_> = stats.iter().map(|s| s.cost_model(cfg.eps, cfg.nu)).collect();
     let neighbours = adjacency(graph);
     let s = cfg.expected_size;
     labels
@@ -144,12 +138,7 @@ fn cleanup(graph: &Graph, labels: &[u32], cfg: &QposConfig) -> Vec<u32> {
             if (stats[l as usize].count as f64) < s {
                 return l;
             }
-            let p = Vector3::from(graph.positions[i]);
-            let n = Vector3::from(graph.normals[i]);
-            let cost = |c: usize| {
-                let d = p - Vector3::from(centres[c]);
-                (d.transpose() * inverse[c] * d)[0] + cfg.nu * (1.0 - n.dot(&normals[c]).abs())
-            };
+            let cost = |c: usize| models[c].cost(&graph.positions[i], &graph.normals[i]);
             let nbr = &neighbours.1[neighbours.0[i] as usize..neighbours.0[i + 1] as usize];
             if nbr.iter().all(|&j| labels[j as usize] == l) {
                 return l; // interior element

@@ -76,6 +76,16 @@ impl SegmentStats {
         }
     }
 
+    /// The clean-up cost of this segment, ready to evaluate for many elements.
+    pub fn cost_model(&self, eps: f64, nu: f64) -> CostModel {
+        CostModel {
+            mean: self.mean(),
+            inverse: (self.covariance() + Matrix3::identity() * eps).try_inverse().unwrap_or_else(Matrix3::zeros),
+            normal: self.normal(),
+            nu,
+        }
+    }
+
     /// Equality up to floating-point rounding (sums recomputed in another order differ slightly).
     pub fn approx_eq(&self, o: &SegmentStats, tol: f64) -> bool {
         let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol * (1.0 + x.abs()));
@@ -83,6 +93,24 @@ impl SegmentStats {
             && close(&self.sum_pos, &o.sum_pos)
             && close(&self.sum_outer, &o.sum_outer)
             && close(&self.sum_normal, &o.sum_normal)
+    }
+}
+
+/// QPOS's clean-up cost of moving an element to one segment:
+/// C(i, l) = (p_i - mu_l)^T (Sigma_l + eps I)^-1 (p_i - mu_l) + nu (1 - |n_i . n_l|).
+#[derive(Clone, Copy, Debug)]
+pub struct CostModel {
+    mean: Vector3<f64>,
+    inverse: Matrix3<f64>,
+    normal: Vector3<f64>,
+    nu: f64,
+}
+
+impl CostModel {
+    #[inline]
+    pub fn cost(&self, p: &[f64; 3], n: &[f64; 3]) -> f64 {
+        let d = Vector3::from(*p) - self.mean;
+        (d.transpose() * self.inverse * d)[0] + self.nu * (1.0 - Vector3::from(*n).dot(&self.normal).abs())
     }
 }
 
