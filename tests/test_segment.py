@@ -147,6 +147,7 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     # OSE came out 16 % above batch: 0.029 against 0.025.)
     seq = SyntheticSequence(seed=11, frames=121, width=320, height=240, sensor="kinect", kind="living")
     vmap, inc = _core.VoxelMap(), _core.IncrementalQpos()
+    twin = _core.IncrementalQpos()  # fed by update_map: the same in one call
     members: dict[int, set] = {}
     for i in range(0, len(seq), 4):
         f = seq[i]
@@ -155,7 +156,10 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
         blocks = vmap.changed_blocks(rev, neighbours=True)
         s = vmap.surface(min_weight=2.0, blocks=blocks)
         ch = inc.update(blocks, s["voxels"], s["centers"], s["normals"])
+        ch_twin = twin.update_map(vmap, rev, min_weight=2.0)
+        assert all(np.array_equal(ch[key], ch_twin[key]) for key in ch)
         vox, seg = inc.assignments()
+        assert all(np.array_equal(a, b) for a, b in zip((vox, seg), twin.assignments(), strict=True))
         now: dict[int, set] = {}
         for v, sid in zip(map(tuple, vox), seg.tolist(), strict=True):
             now.setdefault(sid, set()).add(v)

@@ -148,10 +148,8 @@ class Mapper:
             ms["fusion"] = _since(t)
             if self.segments is not None:
                 t = time.perf_counter()
-                blocks = self.map.changed_blocks(self._qpos_revision, neighbours=True)
+                self.segments.update_map(self.map, self._qpos_revision, min_weight=cfg.mesh_min_weight)
                 self._qpos_revision = self.map.revision
-                s = self.map.surface(min_weight=cfg.mesh_min_weight, blocks=blocks)
-                self.segments.update(blocks, s["voxels"], s["centers"], s["normals"])
                 ms["qpos"] = _since(t)
             if self.refiner is not None and self._key_frames % cfg.segconv_every == 0:
                 t = time.perf_counter()

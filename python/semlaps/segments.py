@@ -64,6 +64,6 @@ def map_segments(vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, k: int) -> M
         )
     table = qpos.table(vmap, k)
     ids = table["ids"].astype(np.int64)
-    voxels, seg = qpos.assignments()
+    voxels, seg = qpos.assignments(sort=False)
     centers = ((voxels + 0.5) * vmap.voxel_size).astype(np.float32)
     return MapSegments(ids, segconv_inputs(table), table["counts"], voxels, centers, np.searchsorted(ids, seg))

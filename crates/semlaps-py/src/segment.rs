@@ -301,6 +301,14 @@ pub fn segment_table_mesh<'py>(
     table_dict(py, t)
 }
 
+fn changes_dict(py: Python<'_>, ch: incremental::SegmentChanges) -> PyResult<Bound<'_, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("created", Array1::from_vec(ch.created).into_pyarray(py))?;
+    d.set_item("changed", Array1::from_vec(ch.changed).into_pyarray(py))?;
+    d.set_item("removed", Array1::from_vec(ch.removed).into_pyarray(py))?;
+    Ok(d)
+}
+
 type Assignments<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<u32>>);
 
 /// QPOS kept up to date with a live map: feed it, after each map update, the changed
@@ -350,11 +358,25 @@ impl IncrementalQpos {
         let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
         let inner = &mut self.inner;
         let ch = run(py, || inner.update(&keys, &vox, &c, &n))?;
-        let d = PyDict::new(py);
-        d.set_item("created", Array1::from_vec(ch.created).into_pyarray(py))?;
-        d.set_item("changed", Array1::from_vec(ch.changed).into_pyarray(py))?;
-        d.set_item("removed", Array1::from_vec(ch.removed).into_pyarray(py))?;
-        Ok(d)
+        changes_dict(py, ch)
+    }
+
+    /// Follows `map` (the live map this QPOS segments) after it changed: the same as
+    /// `update` with `map.changed_blocks(since, neighbours=True)` and the surface of those
+    /// blocks with at least `min_weight`, in one call and without the colours and
+    /// probabilities `VoxelMap.surface` also gathers.
+    #[pyo3(signature = (map, since, min_weight=2.0))]
+    fn update_map<'py>(
+        &mut self,
+        py: Python<'py>,
+        map: PyRef<'py, crate::map::VoxelMap>,
+        since: u64,
+        min_weight: f32,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let inner = &mut self.inner;
+        let vmap = &map.map;
+        let ch = run(py, || inner.update_from_map(vmap, since, min_weight))?;
+        changes_dict(py, ch)
     }
 
     /// The segment table of the live map `map` (the one this QPOS follows): `ids` (S,)
@@ -375,9 +397,11 @@ impl IncrementalQpos {
         Ok(d)
     }
 
-    /// (voxels (N, 3) int64 sorted, segments (N,) uint32): the current assignment.
-    fn assignments<'py>(&self, py: Python<'py>) -> PyResult<Assignments<'py>> {
-        let a = self.inner.assignments();
+    /// (voxels (N, 3) int64, segments (N,) uint32): the current assignment, sorted by
+    /// voxel (or, with `sort=False`, in the order they are stored: faster).
+    #[pyo3(signature = (sort=true))]
+    fn assignments<'py>(&self, py: Python<'py>, sort: bool) -> PyResult<Assignments<'py>> {
+        let a = self.inner.assignments(sort);
         let n = a.len();
         let vox: Vec<i64> = a.iter().flat_map(|(v, _)| *v).collect();
         let seg: Vec<u32> = a.iter().map(|(_, s)| *s).collect();

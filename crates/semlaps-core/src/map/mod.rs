@@ -24,7 +24,7 @@ use rustc_hash::FxHashMap;
 
 pub use fusion::{FuseUpdate, ProbabilityImage};
 pub use integrate::Update;
-pub use surface::Surface;
+pub use surface::{Surface, SurfaceGeometry};
 pub use transfer::Transfer;
 
 use crate::{Error, Result};

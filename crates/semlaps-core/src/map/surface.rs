@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{voxel_index, VoxelMap, BLOCK_SIDE};
+use super::{voxel_index, Block, VoxelMap, BLOCK_SIDE};
 
 /// A real crossing lies within a couple of voxels; beyond half the truncation a sign
 /// change is an artefact (thin structures, noise).
@@ -34,6 +34,14 @@ pub struct Surface {
     pub observations: Vec<u32>,
 }
 
+/// The geometry of surface voxels (see `Surface`).
+#[derive(Clone, Debug, Default)]
+pub struct SurfaceGeometry {
+    pub voxels: Vec<[i64; 3]>,
+    pub centers: Vec<[f32; 3]>,
+    pub normals: Vec<[f32; 3]>,
+}
+
 impl VoxelMap {
     /// Surface voxels with at least `min_weight`, in blocks changed after revision `since`
     /// (0 = all). Ordered by block key, then voxel index: deterministic.
@@ -45,10 +53,70 @@ impl VoxelMap {
 
     /// Surface voxels in the given blocks (unallocated keys are skipped).
     pub fn surface_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Surface {
+        self.surface_of(min_weight, &self.allocated_in_key_order(blocks))
+    }
+
+    /// Slots of the allocated blocks among `blocks`, by key, each once.
+    fn allocated_in_key_order(&self, blocks: &[super::BlockKey]) -> Vec<usize> {
         let mut order: Vec<usize> = blocks.iter().filter_map(|k| self.index.get(k).map(|&i| i as usize)).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
         order.dedup();
-        self.surface_of(min_weight, &order)
+        order
+    }
+
+    /// Only the voxels, centres and normals of `surface_in`: what over-segmentation needs.
+    pub fn surface_geometry_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> SurfaceGeometry {
+        let parts: Vec<SurfaceGeometry> = self
+            .allocated_in_key_order(blocks)
+            .par_iter()
+            .map(|&bi| {
+                let mut out = SurfaceGeometry::default();
+                self.scan_block(bi, min_weight, |_, v, n| {
+                    out.voxels.push(v);
+                    out.centers.push(self.voxel_center(v));
+                    out.normals.push(n);
+                });
+                out
+            })
+            .collect();
+        let mut all = SurfaceGeometry::default();
+        for p in parts {
+            all.voxels.extend(p.voxels);
+            all.centers.extend(p.centers);
+            all.normals.extend(p.normals);
+        }
+        all
+    }
+
+    /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi`, in
+    /// voxel index order.
+    fn scan_block(&self, bi: usize, min_weight: f32, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
+        let (key, block) = (self.keys[bi], &self.blocks[bi]);
+        let faces: [Option<&Block>; 6] = std::array::from_fn(|f| {
+            let mut k = key;
+            k[f / 2] += if f % 2 == 0 { -1 } else { 1 };
+            self.block(&k)
+        });
+        let s = BLOCK_SIDE as i64;
+        for z in 0..BLOCK_SIDE {
+            for y in 0..BLOCK_SIDE {
+                for x in 0..BLOCK_SIDE {
+                    let i = voxel_index(x, y, z);
+                    let t = block.tsdf[i];
+                    if block.weight[i] < min_weight || t.abs() >= MAX_SURFACE_TSDF {
+                        continue;
+                    }
+                    let v = [key[0] as i64 * s + x as i64, key[1] as i64 * s + y as i64, key[2] as i64 * s + z as i64];
+                    let nb = Self::neighbours(block, &faces, [x, y, z], min_weight);
+                    if !at_crossing(&nb, t) {
+                        continue;
+                    }
+                    if let Some(n) = gradient(&nb, t) {
+                        f(i, v, n);
+                    }
+                }
+            }
+        }
     }
 
     fn surface_of(&self, min_weight: f32, order: &[usize]) -> Surface {
@@ -58,48 +126,29 @@ impl VoxelMap {
             .par_iter()
             .map(|&bi| {
                 let mut out = Surface::default();
-                let (key, block) = (self.keys[bi], &self.blocks[bi]);
-                let s = BLOCK_SIDE as i64;
-                for z in 0..BLOCK_SIDE {
-                    for y in 0..BLOCK_SIDE {
-                        for x in 0..BLOCK_SIDE {
-                            let i = voxel_index(x, y, z);
-                            let t = block.tsdf[i];
-                            if block.weight[i] < min_weight || t.abs() >= MAX_SURFACE_TSDF {
-                                continue;
-                            }
-                            let v = [
-                                key[0] as i64 * s + x as i64,
-                                key[1] as i64 * s + y as i64,
-                                key[2] as i64 * s + z as i64,
-                            ];
-                            let nb = self.neighbours(block, v, [x, y, z], min_weight);
-                            if !at_crossing(&nb, t) {
-                                continue;
-                            }
-                            let Some(n) = gradient(&nb, t) else { continue };
-                            let c = block.color[i];
-                            out.voxels.push(v);
-                            out.centers.push(self.voxel_center(v));
-                            out.normals.push(n);
-                            out.sdf.push(t * trunc);
-                            out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
-                            out.weights.push(block.weight[i]);
-                            match block.labels.as_ref().and_then(|l| l.get(i, classes)) {
-                                Some((p, n)) => {
-                                    out.labels.push(argmax(p));
-                                    out.probs.extend_from_slice(p);
-                                    out.observations.push(n);
-                                }
-                                None => {
-                                    out.labels.push(0);
-                                    out.probs.extend(std::iter::repeat_n(1.0 / classes as f32, classes));
-                                    out.observations.push(0);
-                                }
-                            }
+                let block = &self.blocks[bi];
+                self.scan_block(bi, min_weight, |i, v, n| {
+                    let t = block.tsdf[i];
+                    let c = block.color[i];
+                    out.voxels.push(v);
+                    out.centers.push(self.voxel_center(v));
+                    out.normals.push(n);
+                    out.sdf.push(t * trunc);
+                    out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
+                    out.weights.push(block.weight[i]);
+                    match block.labels.as_ref().and_then(|l| l.get(i, classes)) {
+                        Some((p, n)) => {
+                            out.labels.push(argmax(p));
+                            out.probs.extend_from_slice(p);
+                            out.observations.push(n);
+                        }
+                        None => {
+                            out.labels.push(0);
+                            out.probs.extend(std::iter::repeat_n(1.0 / classes as f32, classes));
+                            out.observations.push(0);
                         }
                     }
-                }
+                });
                 out
             })
             .collect();
@@ -118,24 +167,22 @@ impl VoxelMap {
         all
     }
 
-    /// TSDF values of the six face neighbours of voxel `v` (local coordinates `local` in
-    /// `block`), ordered -x, +x, -y, +y, -z, +z; None where unobserved. Neighbours inside
-    /// the block are read directly, the others through the block index.
-    fn neighbours(&self, block: &super::Block, v: [i64; 3], local: [usize; 3], min_weight: f32) -> [Option<f32>; 6] {
+    /// TSDF values of the six face neighbours of voxel `local` of `block`, ordered -x, +x,
+    /// -y, +y, -z, +z; None where unobserved. `faces` are the blocks across the block's
+    /// faces, in the same order.
+    fn neighbours(block: &Block, faces: &[Option<&Block>; 6], local: [usize; 3], min_weight: f32) -> [Option<f32>; 6] {
         let mut out = [None; 6];
         for axis in 0..3 {
             for (j, step) in [-1i64, 1].into_iter().enumerate() {
                 let l = local[axis] as i64 + step;
+                let mut q = local;
+                q[axis] = l.rem_euclid(BLOCK_SIDE as i64) as usize;
+                let i = voxel_index(q[0], q[1], q[2]);
                 let (t, w) = if (0..BLOCK_SIDE as i64).contains(&l) {
-                    let mut q = local;
-                    q[axis] = l as usize;
-                    let i = voxel_index(q[0], q[1], q[2]);
                     (block.tsdf[i], block.weight[i])
                 } else {
-                    let mut n = v;
-                    n[axis] += step;
-                    match self.voxel(n) {
-                        Some(tw) => tw,
+                    match faces[2 * axis + j] {
+                        Some(b) => (b.tsdf[i], b.weight[i]),
                         None => continue,
                     }
                 };

@@ -26,7 +26,7 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{voxel_index, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::map::{voxel_index, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -263,13 +263,15 @@ impl IncrementalQpos {
         })
     }
 
-    /// All (voxel, segment) pairs, sorted by voxel.
-    pub fn assignments(&self) -> Vec<(Voxel, u32)> {
+    /// All (voxel, segment) pairs, sorted by voxel if `sort`, else in storage order.
+    pub fn assignments(&self, sort: bool) -> Vec<(Voxel, u32)> {
         let mut out: Vec<(Voxel, u32)> = Vec::with_capacity(self.elements);
         for b in &self.blocks {
             out.extend(b.items.iter().map(|e| (b.voxel(e.local), e.segment)));
         }
-        out.sort_unstable();
+        if sort {
+            out.sort_unstable();
+        }
         out
     }
 
@@ -340,6 +342,16 @@ impl IncrementalQpos {
         self.elements += 1;
     }
 
+    /// Follows `map` after it changed: the surface of the blocks changed after revision
+    /// `since` (and of the blocks around them, whose normals and crossings a change reaches)
+    /// with at least `min_weight`. The same as `update` with those inputs.
+    pub fn update_from_map(&mut self, map: &VoxelMap, since: u64, min_weight: f32) -> Result<SegmentChanges> {
+        let blocks = map.changed_blocks_and_neighbours(since);
+        let s = map.surface_geometry_in(min_weight, &blocks);
+        let f64s = |v: &[[f32; 3]]| v.iter().map(|x| x.map(|c| c as f64)).collect::<Vec<_>>();
+        self.update(&blocks, &s.voxels, &f64s(&s.centers), &f64s(&s.normals))
+    }
+
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
     /// `centers` and `normals`) all surface voxels those blocks now hold.
     pub fn update(
@@ -384,24 +396,22 @@ impl IncrementalQpos {
         };
 
         // 1. Elements of the changed blocks that left the surface, or turned; and the new
-        //    voxels, in (block, voxel) order.
-        let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
-        let mut wanted = vec![NONE; BLOCK_VOXELS];
-        for (key, list) in sorted_blocks.iter().zip(&incoming) {
-            let existing = self.block_index.get(key).copied();
-            if existing.is_none() && list.is_empty() {
-                continue;
-            }
-            let b = self.block_slot(*key);
-            for &(local, i) in list {
-                wanted[local as usize] = i;
-            }
-            if existing.is_some() {
-                let mut old: Vec<u16> = self.blocks[b as usize].items.iter().map(|e| e.local).collect();
-                old.sort_unstable();
-                for local in old {
-                    let e = *self.blocks[b as usize].get(local).expect("listed element");
-                    let i = wanted[local as usize];
+        //    voxels. First what happens in each block (read only, in parallel), then the
+        //    changes, block by block.
+        type Plan = (Vec<(u16, u32)>, Vec<(u16, u32)>);
+        let plans: Vec<Plan> = sorted_blocks
+            .par_iter()
+            .zip(&incoming)
+            .map(|(key, list)| {
+                let Some(&b) = self.block_index.get(key) else { return (Vec::new(), list.clone()) };
+                let blk = &self.blocks[b as usize];
+                let mut wanted = [NONE; BLOCK_VOXELS];
+                for &(local, i) in list {
+                    wanted[local as usize] = i;
+                }
+                let mut changed: Vec<(u16, u32)> = Vec::new();
+                for e in &blk.items {
+                    let i = wanted[e.local as usize];
                     if i != NONE {
                         // Every integration nudges the normals of all voxels in view; below
                         // the tolerance the element (and so its segment) is left as it was.
@@ -411,28 +421,37 @@ impl IncrementalQpos {
                             continue;
                         }
                     }
-                    touch(&mut before, &self.segments, e.segment);
-                    let seg = &mut self.segments[e.segment as usize];
-                    seg.stats.remove(&e.pos, &e.normal);
-                    if i != NONE {
-                        let (c, n) = (centers[i as usize], normals[i as usize]);
-                        seg.stats.add(&c, &n);
-                        let el = self.blocks[b as usize].get_mut(local).expect("listed element");
-                        el.pos = c;
-                        el.normal = n;
-                    } else {
-                        seg.count_in(b, -1);
-                        self.blocks[b as usize].remove(local);
-                        self.elements -= 1;
-                    }
+                    changed.push((e.local, i));
+                }
+                changed.sort_unstable();
+                let new = list.iter().filter(|(local, _)| blk.get(*local).is_none()).copied().collect();
+                (changed, new)
+            })
+            .collect();
+        let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
+        for (key, (changed, new)) in sorted_blocks.iter().zip(plans) {
+            if changed.is_empty() && new.is_empty() {
+                continue;
+            }
+            let b = self.block_slot(*key);
+            for (local, i) in changed {
+                let e = *self.blocks[b as usize].get(local).expect("planned element");
+                touch(&mut before, &self.segments, e.segment);
+                let seg = &mut self.segments[e.segment as usize];
+                seg.stats.remove(&e.pos, &e.normal);
+                if i != NONE {
+                    let (c, n) = (centers[i as usize], normals[i as usize]);
+                    seg.stats.add(&c, &n);
+                    let el = self.blocks[b as usize].get_mut(local).expect("planned element");
+                    el.pos = c;
+                    el.normal = n;
+                } else {
+                    seg.count_in(b, -1);
+                    self.blocks[b as usize].remove(local);
+                    self.elements -= 1;
                 }
             }
-            for &(local, i) in list {
-                if self.blocks[b as usize].get(local).is_none() {
-                    fresh.push((b, local, i));
-                }
-                wanted[local as usize] = NONE;
-            }
+            fresh.extend(new.into_iter().map(|(local, i)| (b, local, i)));
         }
 
         // New voxels are taken in global (x, y, z) order: growing segments sweep across
@@ -700,7 +719,7 @@ mod tests {
         // Every segment's running sums equal a recomputation from its elements.
         let mut fresh: FxHashMap<u32, SegmentStats> = FxHashMap::default();
         let at: FxHashMap<Voxel, usize> = v2.iter().enumerate().map(|(i, v)| (*v, i)).collect();
-        for (v, id) in q.assignments() {
+        for (v, id) in q.assignments(true) {
             fresh.entry(id).or_default().add(&c2[at[&v]], &n2[at[&v]]);
         }
         assert_eq!(fresh.len(), q.segment_count());
@@ -722,7 +741,7 @@ mod storage_tests {
 
     /// Everything the per-block storage keeps, checked against a plain recomputation.
     fn check(q: &IncrementalQpos, truth: &HashMap<Voxel, ([f64; 3], [f64; 3])>) {
-        let assigned: HashMap<Voxel, u32> = q.assignments().into_iter().collect();
+        let assigned: HashMap<Voxel, u32> = q.assignments(true).into_iter().collect();
         assert_eq!(assigned.len(), truth.len());
         assert_eq!(q.element_count(), truth.len());
         let mut counts: HashMap<(u32, u32), u32> = HashMap::new();
