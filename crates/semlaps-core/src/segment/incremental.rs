@@ -253,12 +253,12 @@ impl IncrementalQpos {
         (0..self.segments.len() as u32).filter(|&id| self.segments[id as usize].stats.count > 0).collect()
     }
 
-    /// The elements of segment `id`, as (block key, voxel index in the block).
-    pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, usize)> + '_ {
+    /// The elements of segment `id`, block by block: (block key, voxel indices in the block).
+    pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, impl Iterator<Item = usize> + '_)> + '_ {
         self.segments.get(id as usize).into_iter().flat_map(move |s| {
-            s.blocks.iter().flat_map(move |&(b, _)| {
+            s.blocks.iter().map(move |&(b, _)| {
                 let blk = &self.blocks[b as usize];
-                blk.items.iter().filter(move |e| e.segment == id).map(move |e| (blk.key, e.local as usize))
+                (blk.key, blk.items.iter().filter(move |e| e.segment == id).map(|e| e.local as usize))
             })
         })
     }

@@ -25,9 +25,11 @@ impl IncrementalQpos {
                 let mut colour = [0.0f64; 3];
                 let mut probs = vec![0.0f64; c];
                 let mut n = 0usize;
-                for (key, i) in self.members(*id) {
-                    n += 1;
-                    if let Some(b) = map.block(&key) {
+                for (key, voxels) in self.members(*id) {
+                    let b = map.block(&key);
+                    for i in voxels {
+                        n += 1;
+                        let Some(b) = b else { continue };
                         for (acc, x) in colour.iter_mut().zip(b.color[i]) {
                             *acc += x as f64;
                         }
