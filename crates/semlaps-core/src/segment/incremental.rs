@@ -155,6 +155,43 @@ impl Segment {
 /// The block slots of the 27 blocks around one block (NO_BLOCK where there is none).
 type Window = [u32; 27];
 
+/// The segments an update touched, each with its statistics from before the update first
+/// touched it.
+#[derive(Default)]
+struct Touched {
+    /// 1 + position in `list` of each segment id, 0 if untouched.
+    at: Vec<u32>,
+    list: Vec<(u32, SegmentStats)>,
+}
+
+impl Touched {
+    fn touch(&mut self, segments: &[Segment], id: u32) {
+        let Some(s) = segments.get(id as usize) else { return };
+        if self.at.len() <= id as usize {
+            self.at.resize(segments.len(), 0);
+        }
+        if self.at[id as usize] == 0 {
+            self.list.push((id, s.stats));
+            self.at[id as usize] = self.list.len() as u32;
+        }
+    }
+
+    /// The touched ids (unordered, each once).
+    fn ids(&self) -> impl Iterator<Item = u32> + '_ {
+        self.list.iter().enumerate().filter(|(k, e)| self.at[e.0 as usize] as usize == k + 1).map(|(_, e)| e.0)
+    }
+
+    fn get(&self, id: u32) -> &SegmentStats {
+        &self.list[self.at[id as usize] as usize - 1].1
+    }
+
+    fn forget(&mut self, id: u32) {
+        if let Some(a) = self.at.get_mut(id as usize) {
+            *a = 0;
+        }
+    }
+}
+
 /// What an update did to the segments.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct SegmentChanges {
@@ -370,10 +407,18 @@ impl IncrementalQpos {
         sorted_blocks.dedup();
         let position: FxHashMap<BlockKey, usize> = sorted_blocks.iter().enumerate().map(|(i, b)| (*b, i)).collect();
         let mut incoming: Vec<Vec<(u16, u32)>> = vec![Vec::new(); sorted_blocks.len()];
+        let mut last: Option<(BlockKey, usize)> = None; // surfaces come block by block
         for (i, v) in voxels.iter().enumerate() {
             let (key, local) = split(v);
-            let Some(&p) = position.get(&key) else {
-                return Err(Error::invalid(format!("voxel {v:?} lies outside the changed blocks")));
+            let p = match last {
+                Some((k, p)) if k == key => p,
+                _ => {
+                    let Some(&p) = position.get(&key) else {
+                        return Err(Error::invalid(format!("voxel {v:?} lies outside the changed blocks")));
+                    };
+                    last = Some((key, p));
+                    p
+                }
             };
             if centers[i].iter().chain(&normals[i]).any(|x| !x.is_finite()) {
                 return Err(Error::invalid(format!("voxel {v:?} has a non-finite centre or normal")));
@@ -388,12 +433,8 @@ impl IncrementalQpos {
         }
 
         // Statistics of every segment as it was before this update first touched it.
-        let mut before: FxHashMap<u32, SegmentStats> = FxHashMap::default();
-        let touch = |before: &mut FxHashMap<u32, SegmentStats>, segments: &[Segment], id: u32| {
-            if let Some(s) = segments.get(id as usize) {
-                before.entry(id).or_insert(s.stats);
-            }
-        };
+        let mut before = Touched::default();
+        let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
 
         // 1. Elements of the changed blocks that left the surface, or turned; and the new
         //    voxels. First what happens in each block (read only, in parallel), then the
@@ -545,8 +586,8 @@ impl IncrementalQpos {
         //    union stays below 1.5 times the expected size.
         let mut small: Vec<u32> = created
             .iter()
-            .chain(before.keys())
             .copied()
+            .chain(before.ids())
             .filter(|&id| self.stats(id).is_some_and(|s| s.count < min_size))
             .collect();
         small.sort_unstable();
@@ -593,7 +634,7 @@ impl IncrementalQpos {
         //    segments of at least the expected size move to the bordering segment (or stay)
         //    by the lowest cost, judged against the statistics before the moves.
         if self.cfg.cleanup {
-            let mut ids: Vec<u32> = created.iter().chain(before.keys()).copied().collect();
+            let mut ids: Vec<u32> = created.iter().copied().chain(before.ids()).collect();
             ids.sort_unstable();
             ids.dedup();
             ids.retain(|&id| self.stats(id).is_some_and(|s| s.count as f64 >= self.cfg.expected_size));
@@ -655,23 +696,23 @@ impl IncrementalQpos {
         created.retain(|&id| {
             let alive = self.segments[id as usize].stats.count > 0;
             if !alive {
-                before.remove(&id);
+                before.forget(id);
             }
             alive
         });
 
         // 6. What changed.
         let mut changes = SegmentChanges { created, ..Default::default() };
-        let mut ids: Vec<u32> = before.keys().copied().collect();
+        let mut ids: Vec<u32> = before.ids().collect();
         ids.sort_unstable();
         for id in ids {
             let now = self.segments[id as usize].stats;
             if now.count == 0 {
-                if before[&id].count > 0 {
+                if before.get(id).count > 0 {
                     changes.removed.push(id);
                 }
                 self.segments[id as usize] = Segment::default();
-            } else if now != before[&id] && !changes.created.contains(&id) {
+            } else if now != *before.get(id) && !changes.created.contains(&id) {
                 changes.changed.push(id);
             }
         }
