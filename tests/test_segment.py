@@ -168,6 +168,9 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
         moved = {sid for sid in now.keys() & members.keys() if now[sid] != members[sid]}
         assert moved <= set(ch["changed"].tolist()), "every segment whose members changed is reported"
         members = now
+    with pytest.raises(ValueError, match="min_weight"):
+        twin.update_map(vmap, 0, min_weight=float("nan"))
+    assert twin.element_count == inc.element_count  # the refused call changed nothing
     # The tracked elements are exactly the map's surface voxels.
     final = vmap.surface(min_weight=2.0)
     vox, seg = inc.assignments()

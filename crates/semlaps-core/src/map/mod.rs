@@ -242,6 +242,14 @@ impl VoxelMap {
         (key, voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize))
     }
 
+    /// Global integer coordinates of voxel `index` of block `key` (the inverse of `locate`).
+    #[inline]
+    pub fn voxel_at(key: BlockKey, index: usize) -> [i64; 3] {
+        let s = BLOCK_SIDE as i64;
+        let i = index as i64;
+        [key[0] as i64 * s + i % s, key[1] as i64 * s + (i / s) % s, key[2] as i64 * s + i / (s * s)]
+    }
+
     pub fn block(&self, key: &BlockKey) -> Option<&Block> {
         self.index.get(key).map(|&i| &*self.blocks[i as usize])
     }

@@ -66,26 +66,18 @@ impl VoxelMap {
 
     /// Only the voxels, centres and normals of `surface_in`: what over-segmentation needs.
     pub fn surface_geometry_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> SurfaceGeometry {
-        let parts: Vec<SurfaceGeometry> = self
-            .allocated_in_key_order(blocks)
-            .par_iter()
-            .map(|&bi| {
-                let mut out = SurfaceGeometry::default();
-                self.scan_block(bi, min_weight, |_, v, n| {
-                    out.voxels.push(v);
-                    out.centers.push(self.voxel_center(v));
-                    out.normals.push(n);
-                });
-                out
+        let scan = |bi: usize, out: &mut SurfaceGeometry| {
+            self.scan_block(bi, min_weight, |_, v, n| {
+                out.voxels.push(v);
+                out.centers.push(self.voxel_center(v));
+                out.normals.push(n);
             })
-            .collect();
-        let mut all = SurfaceGeometry::default();
-        for p in parts {
+        };
+        gather(&self.allocated_in_key_order(blocks), scan, |all, p| {
             all.voxels.extend(p.voxels);
             all.centers.extend(p.centers);
             all.normals.extend(p.normals);
-        }
-        all
+        })
     }
 
     /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi`, in
@@ -122,38 +114,32 @@ impl VoxelMap {
     fn surface_of(&self, min_weight: f32, order: &[usize]) -> Surface {
         let trunc = self.config.truncation();
         let classes = self.config.num_classes;
-        let parts: Vec<Surface> = order
-            .par_iter()
-            .map(|&bi| {
-                let mut out = Surface::default();
-                let block = &self.blocks[bi];
-                self.scan_block(bi, min_weight, |i, v, n| {
-                    let t = block.tsdf[i];
-                    let c = block.color[i];
-                    out.voxels.push(v);
-                    out.centers.push(self.voxel_center(v));
-                    out.normals.push(n);
-                    out.sdf.push(t * trunc);
-                    out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
-                    out.weights.push(block.weight[i]);
-                    match block.labels.as_ref().and_then(|l| l.get(i, classes)) {
-                        Some((p, n)) => {
-                            out.labels.push(argmax(p));
-                            out.probs.extend_from_slice(p);
-                            out.observations.push(n);
-                        }
-                        None => {
-                            out.labels.push(0);
-                            out.probs.extend(std::iter::repeat_n(1.0 / classes as f32, classes));
-                            out.observations.push(0);
-                        }
+        let scan = |bi: usize, out: &mut Surface| {
+            let block = &self.blocks[bi];
+            self.scan_block(bi, min_weight, |i, v, n| {
+                let t = block.tsdf[i];
+                let c = block.color[i];
+                out.voxels.push(v);
+                out.centers.push(self.voxel_center(v));
+                out.normals.push(n);
+                out.sdf.push(t * trunc);
+                out.colors.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
+                out.weights.push(block.weight[i]);
+                match block.labels.as_ref().and_then(|l| l.get(i, classes)) {
+                    Some((p, n)) => {
+                        out.labels.push(argmax(p));
+                        out.probs.extend_from_slice(p);
+                        out.observations.push(n);
                     }
-                });
-                out
+                    None => {
+                        out.labels.push(0);
+                        out.probs.extend(std::iter::repeat_n(1.0 / classes as f32, classes));
+                        out.observations.push(0);
+                    }
+                }
             })
-            .collect();
-        let mut all = Surface::default();
-        for p in parts {
+        };
+        gather(order, scan, |all, p| {
             all.voxels.extend(p.voxels);
             all.centers.extend(p.centers);
             all.normals.extend(p.normals);
@@ -163,8 +149,7 @@ impl VoxelMap {
             all.labels.extend(p.labels);
             all.probs.extend(p.probs);
             all.observations.extend(p.observations);
-        }
-        all
+        })
     }
 
     /// TSDF values of the six face neighbours of voxel `local` of `block`, ordered -x, +x,
@@ -193,6 +178,23 @@ impl VoxelMap {
         }
         out
     }
+}
+
+/// Runs `scan` on the blocks `order` in parallel, then appends the parts in that order.
+fn gather<T: Default + Send>(order: &[usize], scan: impl Fn(usize, &mut T) + Sync, append: impl Fn(&mut T, T)) -> T {
+    let parts: Vec<T> = order
+        .par_iter()
+        .map(|&bi| {
+            let mut out = T::default();
+            scan(bi, &mut out);
+            out
+        })
+        .collect();
+    let mut all = T::default();
+    for p in parts {
+        append(&mut all, p);
+    }
+    all
 }
 
 /// Whether a face neighbour has the other sign and is no closer to zero than `t`.

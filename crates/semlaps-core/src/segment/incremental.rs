@@ -26,7 +26,7 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{voxel_index, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::map::{VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -118,9 +118,7 @@ impl BlockElements {
     }
 
     fn voxel(&self, local: u16) -> Voxel {
-        let s = BLOCK_SIDE as i64;
-        let l = local as i64;
-        [self.key[0] as i64 * s + l % s, self.key[1] as i64 * s + (l / s) % s, self.key[2] as i64 * s + l / (s * s)]
+        VoxelMap::voxel_at(self.key, local as usize)
     }
 }
 
@@ -214,10 +212,8 @@ pub struct IncrementalQpos {
 }
 
 fn split(v: &Voxel) -> (BlockKey, u16) {
-    let s = BLOCK_SIDE as i64;
-    let key = [v[0].div_euclid(s) as i32, v[1].div_euclid(s) as i32, v[2].div_euclid(s) as i32];
-    let local = voxel_index(v[0].rem_euclid(s) as usize, v[1].rem_euclid(s) as usize, v[2].rem_euclid(s) as usize);
-    (key, local as u16)
+    let (key, index) = VoxelMap::locate(*v);
+    (key, index as u16)
 }
 
 /// For each voxel of a block, where its 26 neighbours are: (window index << 16) | voxel
@@ -383,6 +379,9 @@ impl IncrementalQpos {
     /// `since` (and of the blocks around them, whose normals and crossings a change reaches)
     /// with at least `min_weight`. The same as `update` with those inputs.
     pub fn update_from_map(&mut self, map: &VoxelMap, since: u64, min_weight: f32) -> Result<SegmentChanges> {
+        if !(min_weight.is_finite() && min_weight >= 0.0) {
+            return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
+        }
         let blocks = map.changed_blocks_and_neighbours(since);
         let s = map.surface_geometry_in(min_weight, &blocks);
         let f64s = |v: &[[f32; 3]]| v.iter().map(|x| x.map(|c| c as f64)).collect::<Vec<_>>();
