@@ -81,7 +81,9 @@ def test_a_few_steps_learn_labels_from_geometry():
     opt = torch.optim.Adam(net.parameters(), lr=5e-3)
     args = (features, centres.float(), normals.float(), cov.float(), nb)
     losses = []
-    for _ in range(150):
+    # 150 steps were marginal: some initialisations (e.g. torch.manual_seed(2), or the
+    # same seed on another torch build) stopped at 84 %; by 300 steps every seed tried is at 100 %.
+    for _ in range(300):
         loss = torch.nn.functional.cross_entropy(net(*args), labels)
         opt.zero_grad()
         loss.backward()
