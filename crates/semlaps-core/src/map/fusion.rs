@@ -13,10 +13,6 @@ use crate::{Error, Result};
 const INPUT_FLOOR: f32 = 1e-3;
 /// Stored probabilities never fall below this (f32 would underflow to 0 and stick).
 const STATE_FLOOR: f32 = 1e-30;
-/// Voxels within this many voxel sizes of the surface receive labels: enough for the
-/// surface layer (whose projective distance can exceed half a voxel on slanted surfaces),
-/// few enough to keep fusion cheap.
-const LABEL_BAND_VOXELS: f32 = 1.5;
 /// Pixels per sample when finding the blocks in view, as a fraction of the image width:
 /// the blocks exist already, and a 16 cm block 4 m away still spans 23 of 640 pixels.
 const FUSE_TOUCH_SAMPLES_ACROSS: usize = 80;
@@ -133,7 +129,6 @@ impl VoxelMap {
 
         self.revision += 1;
         let revision = self.revision;
-        let band = LABEL_BAND_VOXELS * self.config.voxel_size / self.config.truncation();
         let vs = self.config.voxel_size;
         let world_to_cam = pose.inverse();
         let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
@@ -167,11 +162,16 @@ impl VoxelMap {
                     // projected before any is fused, so that the depth and probability reads,
                     // scattered over rows and mostly cache misses, are requested together
                     // (prefetch hints) instead of one at a time.
+                    // The block's label-band mask (kept by integration), not its distance
+                    // field: reading 4 KiB per block was a quarter of fusion's time.
                     band_voxels.clear();
-                    band_voxels.extend(
-                        (0..BLOCK_VOXELS as u16)
-                            .filter(|&vi| block.weight[vi as usize] > 0.0 && block.tsdf[vi as usize].abs() <= band),
-                    );
+                    for (run, &word) in block.label_band.iter().enumerate() {
+                        let mut bits = word;
+                        while bits != 0 {
+                            band_voxels.push((run * 64) as u16 + bits.trailing_zeros() as u16);
+                            bits &= bits - 1;
+                        }
+                    }
                     seen.clear();
                     for &vi in band_voxels.iter() {
                         let i = vi as usize;
@@ -298,6 +298,38 @@ mod tests {
         assert!(p[0] > 0.99 && p[2] < 0.01, "{p:?}");
         // Never-seen voxels keep the uniform prior.
         assert_eq!(map.voxel_probabilities([100, 100, 100]), (vec![1.0 / 3.0; 3], 0));
+    }
+
+    #[test]
+    fn label_band_mask_follows_the_distance_field_and_survives_a_reload() {
+        // A slanted, bumpy wall seen from a few poses: voxels enter and leave the band.
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        for step in 0..4 {
+            let depth: Vec<f32> =
+                (0..80 * 60).map(|i| 1.0 + 0.01 * (i % 80) as f32 + 0.03 * ((i / 80 + step) % 7) as f32).collect();
+            let pose = Isometry3::translation(0.02 * step as f64, 0.0, -0.05 * step as f64);
+            map.integrate(&depth, None, &k, &pose).unwrap();
+        }
+        let band = map.config().label_band();
+        let expected = |b: &crate::map::Block| {
+            let mut bits = [0u64; BLOCK_VOXELS / 64];
+            for i in 0..BLOCK_VOXELS {
+                if b.weight[i] > 0.0 && b.tsdf[i].abs() <= band {
+                    bits[i / 64] |= 1 << (i % 64);
+                }
+            }
+            bits
+        };
+        let (mut set, mut clear) = (0, 0);
+        for b in &map.blocks {
+            assert_eq!(b.label_band, expected(b));
+            set += b.label_band.iter().map(|w| w.count_ones()).sum::<u32>();
+            clear += b.weight.iter().filter(|&&w| w > 0.0).count() as u32;
+        }
+        assert!(set > 0 && (set as f32) < clear as f32 * 0.8, "{set} of {clear} observed voxels in the band");
+        let loaded = crate::map::persist::decode(&crate::map::persist::encode(&map)).unwrap();
+        assert!(loaded.blocks.iter().all(|b| b.label_band == expected(b)));
     }
 
     #[test]

@@ -85,6 +85,7 @@ impl VoxelMap {
         let tr = world_to_cam.translation.vector.cast::<f32>();
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         let max_weight = cfg.max_weight;
+        let label_band = cfg.label_band();
         let ordered = blocks_in_image_order(&mut self.blocks, &self.keys, &selected, vs, &world_to_cam, k);
         let keys = &self.keys;
         let changed: Vec<BlockKey> = ordered
@@ -125,7 +126,9 @@ impl VoxelMap {
                             let w_old = block.weight[vi];
                             let w_new = (w_old + 1.0).min(max_weight);
                             let inv = 1.0 / (w_old + 1.0);
-                            block.tsdf[vi] = (block.tsdf[vi] * w_old + tsdf) * inv;
+                            let fused = (block.tsdf[vi] * w_old + tsdf) * inv;
+                            block.tsdf[vi] = fused;
+                            block.set_label_band(vi, fused.abs() <= label_band);
                             if let Some(col) = color {
                                 if sdf < trunc {
                                     let rgb = &col[3 * pix..3 * pix + 3];

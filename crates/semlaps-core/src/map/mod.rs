@@ -72,6 +72,13 @@ impl MapConfig {
         self.voxel_size * self.truncation_voxels
     }
 
+    /// Voxels with |tsdf| at most this (TSDF units) receive labels: 1.5 voxels, enough for
+    /// the surface layer (whose projective distance can exceed half a voxel on slanted
+    /// surfaces), few enough to keep fusion cheap.
+    pub fn label_band(&self) -> f32 {
+        1.5 / self.truncation_voxels
+    }
+
     pub fn validate(&self) -> Result<()> {
         let positive = |v: f32| v.is_finite() && v > 0.0;
         if !(positive(self.voxel_size) && self.voxel_size >= 1e-3) {
@@ -111,6 +118,10 @@ pub struct Block {
     pub updated: u64,
     /// Fused class probabilities of the voxels that have been labelled.
     pub labels: Option<Box<LabelStore>>,
+    /// Bit i (of word i / 64) is set when voxel i is observed and within the label band,
+    /// so that fusion reads 64 bytes per block instead of its whole distance field.
+    /// Integration keeps it; `refresh_label_band` rebuilds it.
+    pub(crate) label_band: [u64; BLOCK_VOXELS / 64],
 }
 
 /// Class probabilities of a block's labelled voxels: `slot[i]` indexes the `C`-long
@@ -147,7 +158,29 @@ impl Block {
             color: [[0.0; 3]; BLOCK_VOXELS],
             updated: 0,
             labels: None,
+            label_band: [0; BLOCK_VOXELS / 64],
         })
+    }
+
+    /// Rebuilds the label-band mask from the distance field (`band` as in
+    /// `MapConfig::label_band`). Written as a mask per run of 64 voxels, which vectorises.
+    pub(crate) fn refresh_label_band(&mut self, band: f32) {
+        for (word, (w, t)) in
+            self.label_band.iter_mut().zip(self.weight.chunks_exact(64).zip(self.tsdf.chunks_exact(64)))
+        {
+            let mut bits = 0u64;
+            for j in 0..64 {
+                bits |= (((w[j] > 0.0) & (t[j].abs() <= band)) as u64) << j;
+            }
+            *word = bits;
+        }
+    }
+
+    /// Sets voxel `i`'s label-band bit to `near`.
+    #[inline]
+    pub(crate) fn set_label_band(&mut self, i: usize, near: bool) {
+        let word = &mut self.label_band[i / 64];
+        *word = (*word & !(1u64 << (i % 64))) | ((near as u64) << (i % 64));
     }
 }
 
