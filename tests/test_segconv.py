@@ -52,6 +52,32 @@ def test_pair_features_do_not_change_when_the_scene_rotates_and_moves():
 
 @pytest.mark.parametrize(
     "config",
+    [SegConvConfig(), SegConvConfig(directional_variances=False), SegConvConfig(view_invariant=False)],
+    ids=["full", "no-sigma", "no-vi"],
+)
+def test_native_kernel_inputs_equal_torch(config):
+    """The runtime computes the weight-net's inputs in Rust; training computes them in
+    torch. Degenerate pairs included: coincident centres, a normal along the offset."""
+    from semlaps import _core
+
+    centres, normals, cov, nb = _random_segments(200, 16, seed=4)
+    centres[5] = centres[7]
+    normals[9] = torch.nn.functional.normalize(centres[nb[9, 1]] - centres[9], dim=0)
+    rows = torch.arange(0, 200, 3)
+    c, n, s = centres.float(), normals.float(), cov.float()
+    want = SegConvNet(config).kernel_inputs(c, n, s, nb[rows], rows).numpy()
+    got = _core.segconv_kernel_inputs(c.numpy(), n.numpy(), s.numpy(), nb.numpy(), rows.numpy(),
+                                      config.view_invariant, config.directional_variances)  # fmt: skip
+    assert got.shape == want.shape == (len(rows), 16, config.kernel_inputs)
+    # f32 rounding, amplified where n_x is nearly along the offset (v is then normalised
+    # from a short vector): measured 2.7e-5 at worst here.
+    assert abs(got - want).max() < 1e-4
+    with pytest.raises(ValueError, match="out of range"):
+        _core.segconv_kernel_inputs(c.numpy(), n.numpy(), s.numpy(), nb.numpy() + 200, rows.numpy())
+
+
+@pytest.mark.parametrize(
+    "config",
     [
         SegConvConfig(),
         SegConvConfig(view_invariant=False),

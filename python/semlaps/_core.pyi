@@ -23,6 +23,7 @@ __all__ = [
     "nearest_points",
     "qpos_mesh",
     "qpos_voxels",
+    "segconv_kernel_inputs",
     "segment_table_mesh",
     "segment_table_voxels",
     "segmentation_metrics",
@@ -251,3 +252,12 @@ def segment_table_mesh(
     probs: NDArray[np.float32] | None = None,
     k: int = 64,
 ) -> dict[str, NDArray[Any]]: ...
+def segconv_kernel_inputs(
+    centres: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    covariances: NDArray[np.float32],
+    neighbours: NDArray[np.int64],
+    rows: NDArray[np.int64],
+    view_invariant: bool = True,
+    directional_variances: bool = True,
+) -> NDArray[np.float32]: ...

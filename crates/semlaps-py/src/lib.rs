@@ -289,6 +289,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::label_components, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segment_table_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segment_table_mesh, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::segconv_kernel_inputs, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     m.add_class::<mcap::McapRgbd>()?;

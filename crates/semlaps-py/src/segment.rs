@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use semlaps_core::segment::{
-    felzenszwalb, incremental, metrics, qpos, supervoxel, table, Graph, MergeRule, QposConfig,
+    felzenszwalb, incremental, metrics, pair_features, qpos, supervoxel, table, Graph, MergeRule, QposConfig,
 };
 
 use crate::run;
@@ -408,4 +408,49 @@ impl IncrementalQpos {
         let vox = Array2::from_shape_vec((n, 3), vox).map_err(|e| PyValueError::new_err(e.to_string()))?;
         Ok((vox.into_pyarray(py), Array1::from_vec(seg).into_pyarray(py)))
     }
+}
+
+/// SegConvNet's kernel inputs (R, K, D) float32 for the segments `rows` (R,) int64:
+/// per neighbour, the offset s_y - s_x and then (with `view_invariant`) the pair
+/// features phi_xy, the last two of them only with `directional_variances`. centres
+/// and normals (S, 3), covariances (S, 3, 3) float32, neighbours (S, K) int64.
+#[pyfunction]
+#[pyo3(signature = (centres, normals, covariances, neighbours, rows, view_invariant=true, directional_variances=true))]
+#[allow(clippy::too_many_arguments)]
+pub fn segconv_kernel_inputs<'py>(
+    py: Python<'py>,
+    centres: PyReadonlyArray2<'py, f32>,
+    normals: PyReadonlyArray2<'py, f32>,
+    covariances: numpy::PyReadonlyArray3<'py, f32>,
+    neighbours: PyReadonlyArray2<'py, i64>,
+    rows: PyReadonlyArray1<'py, i64>,
+    view_invariant: bool,
+    directional_variances: bool,
+) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
+    let triples = |a: &PyReadonlyArray2<'py, f32>, what: &str| -> PyResult<Vec<[f32; 3]>> {
+        let v = a.as_array();
+        if v.shape()[1] != 3 {
+            return Err(PyValueError::new_err(format!("{what} must have shape (S, 3), got {:?}", v.shape())));
+        }
+        Ok(v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
+    };
+    let (c, n) = (triples(&centres, "centres")?, triples(&normals, "normals")?);
+    let cov = covariances.as_array();
+    if cov.shape()[1..] != [3, 3] {
+        return Err(PyValueError::new_err(format!("covariances must have shape (S, 3, 3), got {:?}", cov.shape())));
+    }
+    let cov: Vec<[f32; 9]> = cov.outer_iter().map(|m| std::array::from_fn(|i| m[[i / 3, i % 3]])).collect();
+    let nb = neighbours.as_array();
+    let k = nb.shape()[1];
+    if nb.iter().any(|&j| j < 0) || rows.as_array().iter().any(|&r| r < 0) {
+        return Err(PyValueError::new_err("neighbour indices and rows must be non-negative"));
+    }
+    let nb: Vec<u32> = nb.iter().map(|&j| j.min(u32::MAX as i64) as u32).collect();
+    let rows: Vec<usize> = rows.as_array().iter().map(|&r| r as usize).collect();
+    let layout = pair_features::KernelLayout { view_invariant, directional_variances };
+    let s = pair_features::Segments { centres: &c, normals: &n, covariances: &cov, neighbours: &nb, k };
+    let out = run(py, || pair_features::kernel_inputs(&s, &rows, layout))?;
+    let out = numpy::ndarray::Array3::from_shape_vec((rows.len(), k, layout.width()), out)
+        .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok(out.into_pyarray(py))
 }

@@ -179,10 +179,11 @@ class SegConvNet(nn.Module):
             x = layer(x, kernel_in, neighbours)
         return self._logits(x, own)
 
-    def update(self, features, centres, normals, covariances, neighbours, rows, caches, at=None):
+    def update(self, features, kernel_in, neighbours, rows, caches, at=None):
         """The network re-run on part of the segments only, given what an earlier run
         left (exact: equal to `forward` on the current inputs when the caches and
-        `rows` are right).
+        `rows` are right). `kernel_in` holds the kernel inputs (`kernel_inputs`) of the
+        segments rows[L]: the runtime computes them natively (`_core.segconv_kernel_inputs`).
 
         `rows` holds L + 1 ascending index tensors: rows[0] the segments whose input features
         changed, rows[l] the segments whose layer-l output must be recomputed (those
@@ -192,10 +193,9 @@ class SegConvNet(nn.Module):
         gives the positions of rows[l + 1] within rows[L] (found here when not given;
         the ONNX graph takes them as inputs). Returns the logits of rows[L] and the
         updated caches."""
-        # Kernel inputs once, for the last (largest) row set; earlier layers take theirs
+        # Kernel inputs come for the last (largest) row set; earlier layers take theirs
         # by position: rows[l] lies within rows[L], both ascending.
         last = rows[-1]
-        kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours[last], last)
         x = self._inputs(features[rows[0]])
         values, out = self.layers[0].values(x), []
         for i, layer in enumerate(self.layers):
@@ -226,8 +226,9 @@ class SegConvNet(nn.Module):
             raise ValueError("segment covariances must be finite")
 
 
-GEOMETRY_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
-ONNX_FORMAT = "semlaps-segconv-onnx"
+# The graph's per-segment inputs: the kernel inputs are computed outside it.
+GRAPH_INPUTS = ("features", "kernel_inputs", "neighbours")
+ONNX_FORMAT = "semlaps-segconv-onnx/2"
 
 
 class _UpdateStep(nn.Module):
@@ -238,15 +239,15 @@ class _UpdateStep(nn.Module):
         self.model = model
 
     def forward(self, *args):
-        n = len(self.model.layers)
-        geometry, rows, at, caches = args[:5], args[5 : 6 + n], args[6 + n : 6 + 2 * n], args[6 + 2 * n :]
-        return self.model.update(*geometry, list(rows), list(caches), list(at))
+        n, g = len(self.model.layers), len(GRAPH_INPUTS)
+        inputs, rows, at, caches = args[:g], args[g : g + n + 1], args[g + n + 1 : g + 2 * n + 1], args[g + 2 * n + 1 :]
+        return self.model.update(*inputs, list(rows), list(caches), list(at))
 
 
 def onnx_names(layers: int) -> tuple[list[str], list[str]]:
     """Input and output names of the exported graph."""
     inputs = [
-        *GEOMETRY_NAMES,
+        *GRAPH_INPUTS,
         *(f"rows{i}" for i in range(layers + 1)),
         *(f"at{i}" for i in range(layers)),
         *(f"cache{i}" for i in range(layers)),
@@ -266,18 +267,22 @@ def export_onnx(model: SegConvNet, path: str | os.PathLike[str], k: int = 16) ->
     s = max(k, 2)
     centres = torch.rand(s, 3)
     rows = [torch.arange(s) for _ in range(n + 1)]
+    neighbours = torch.cdist(centres, centres).argsort(1)[:, :k]
+    normals = torch.nn.functional.normalize(torch.randn(s, 3), dim=1)
+    with torch.no_grad():
+        kernel_in = model.kernel_inputs(centres, normals, torch.eye(3).expand(s, 3, 3) * 0.01, neighbours)
     example = (
         torch.rand(s, model.config.in_features),
-        centres,
-        torch.nn.functional.normalize(torch.randn(s, 3), dim=1),
-        torch.eye(3).expand(s, 3, 3) * 0.01,
-        torch.cdist(centres, centres).argsort(1)[:, :k],
+        kernel_in,
+        neighbours,
         *rows,
         *rows[1:],
         *(torch.zeros(s, layer.feature_net[-1].out_features) for layer in model.layers),
     )
     inputs, outputs = onnx_names(n)
-    axes = {name: {0: "segments"} for name in (*GEOMETRY_NAMES, *inputs[6 + 2 * n :], *outputs[1:])}
+    g = len(GRAPH_INPUTS)
+    axes = {name: {0: "segments"} for name in ("features", "neighbours", *inputs[g + 2 * n + 1 :], *outputs[1:])}
+    axes["kernel_inputs"] = {0: f"rows{n}"}
     axes.update({f"rows{i}": {0: f"rows{i}"} for i in range(n + 1)})
     axes.update({f"at{i}": {0: f"rows{i + 1}"} for i in range(n)})
     axes["logits"] = {0: f"rows{n}"}

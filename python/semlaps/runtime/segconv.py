@@ -9,9 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _core
 from .lpn import ModelError, open_session
 
-ONNX_FORMAT = "semlaps-segconv-onnx"
+ONNX_FORMAT = "semlaps-segconv-onnx/2"
+# A segment map as SegConvNet takes it (see `semlaps.segments.segconv_inputs`).
 GEOMETRY_NAMES = ("features", "centres", "normals", "covariances", "neighbours")
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "segconv-k32.onnx"
 
@@ -58,8 +60,14 @@ class SegConvRuntime:
     ) -> tuple[np.ndarray, list[np.ndarray]]:
         """One run of the graph: logits of rows[-1] and the updated per-layer caches."""
         self.check(inputs)
-        feed = {name: np.ascontiguousarray(inputs[name], np.int64 if name == "neighbours" else np.float32)
-                for name in GEOMETRY_NAMES}  # fmt: skip
+        x = {name: np.ascontiguousarray(inputs[name], np.int64 if name == "neighbours" else np.float32)
+             for name in GEOMETRY_NAMES}  # fmt: skip
+        # The weight-net's inputs, natively: as tensor operations they were most of the graph's time.
+        kernel_in = _core.segconv_kernel_inputs(
+            x["centres"], x["normals"], x["covariances"], x["neighbours"], np.ascontiguousarray(rows[-1], np.int64),
+            self.config["view_invariant"], self.config["directional_variances"],
+        )  # fmt: skip
+        feed = {"features": x["features"], "kernel_inputs": kernel_in, "neighbours": x["neighbours"]}
         feed.update({f"rows{i}": np.ascontiguousarray(r, np.int64) for i, r in enumerate(rows)})
         # Where each layer's rows sit within the last layer's (all ascending).
         feed.update({f"at{i}": np.searchsorted(rows[-1], r).astype(np.int64) for i, r in enumerate(rows[1:])})

@@ -9,13 +9,15 @@
 //! - [`supervoxel`]: the supervoxel baseline of Lin et al. 2018 on the same graph;
 //! - [`metrics`]: under- and over-segmentation errors against ground truth;
 //! - [`table`]: per-segment statistics and neighbours, the segment network's input
-//!   (`IncrementalQpos::table` builds it for a live map).
+//!   (`IncrementalQpos::table` builds it for a live map);
+//! - [`pair_features`]: the segment network's kernel inputs per segment and neighbour.
 
 pub mod felzenszwalb;
 pub mod graph;
 pub mod incremental;
 mod live;
 pub mod metrics;
+pub mod pair_features;
 pub mod qpos;
 pub mod stats;
 pub mod supervoxel;

@@ -1,0 +1,236 @@
+//! The kernel inputs of SegConvNet's weight-net, per segment and neighbour: the offset
+//! r = s_y - s_x and the view-invariant pair features phi_xy (the paper's "Segment-
+//! Convolutional Network"; the definition and its conventions are those of
+//! `semlaps.models.segconv.pair_features`, which trains the network). Computed here
+//! rather than inside the ONNX graph: as dozens of small tensor operations it was most
+//! of the graph's run time.
+
+use rayon::prelude::*;
+
+use crate::{Error, Result};
+
+/// Below this length r counts as zero (the segment itself, or a coincident one).
+const ZERO_OFFSET: f32 = 1e-9;
+/// Below this length n_x counts as parallel to r^.
+const PARALLEL: f32 = 1e-6;
+
+/// Which kernel inputs the network takes (its ablation switches).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KernelLayout {
+    /// phi_xy after r (else r alone).
+    pub view_invariant: bool,
+    /// phi_xy keeps its two directional variances sigma_x, sigma_y.
+    pub directional_variances: bool,
+}
+
+impl KernelLayout {
+    /// Values per (segment, neighbour) pair.
+    pub fn width(&self) -> usize {
+        match (self.view_invariant, self.directional_variances) {
+            (false, _) => 3,
+            (true, true) => 13,
+            (true, false) => 11,
+        }
+    }
+}
+
+/// Segments as the network sees them.
+pub struct Segments<'a> {
+    pub centres: &'a [[f32; 3]],
+    /// Unit normals.
+    pub normals: &'a [[f32; 3]],
+    /// Row-major 3x3 covariances.
+    pub covariances: &'a [[f32; 9]],
+    /// `k` neighbour indices per segment, row-major.
+    pub neighbours: &'a [u32],
+    pub k: usize,
+}
+
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+
+fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+fn norm(a: [f32; 3]) -> f32 {
+    dot(a, a).sqrt()
+}
+
+/// sqrt(u^T cov u), the spread of a segment along the unit direction u.
+fn spread(cov: &[f32; 9], u: [f32; 3]) -> f32 {
+    let q: f32 = (0..3).flat_map(|i| (0..3).map(move |j| u[i] * cov[3 * i + j] * u[j])).sum();
+    q.max(0.0).sqrt()
+}
+
+/// A unit vector perpendicular to the unit vector `u`: the coordinate axis least aligned
+/// with it (the first on ties), without its `u` component.
+fn perpendicular(u: [f32; 3]) -> [f32; 3] {
+    let a = u.map(f32::abs);
+    let i = if a[0] <= a[1] && a[0] <= a[2] {
+        0
+    } else if a[1] <= a[2] {
+        1
+    } else {
+        2
+    };
+    let mut axis = [0.0; 3];
+    axis[i] = 1.0;
+    let p = sub(axis, scale(u, dot(axis, u)));
+    scale(p, 1.0 / norm(p).max(ZERO_OFFSET))
+}
+
+/// The kernel inputs of segment x and neighbour y, written into `out` (layout.width() values):
+/// r, then [n_x.n_y, r^.n_x, r^.n_y, n_y.v, n_y.w, r.n_x, r.(n_y x n_x), |r|, sigma_x, sigma_y]
+/// with (r^, v, w) the frame Gram-Schmidt builds from r^ and n_x.
+fn pair(s: &Segments, x: usize, y: usize, layout: KernelLayout, out: &mut [f32]) {
+    let r = sub(s.centres[y], s.centres[x]);
+    out[..3].copy_from_slice(&r);
+    if !layout.view_invariant {
+        return;
+    }
+    let (nx, ny) = (s.normals[x], s.normals[y]);
+    let dist = norm(r);
+    let r_hat = scale(r, 1.0 / dist.max(ZERO_OFFSET));
+    let v = if dist > ZERO_OFFSET {
+        let v = sub(nx, scale(r_hat, dot(nx, r_hat)));
+        let v_norm = norm(v);
+        if v_norm > PARALLEL {
+            scale(v, 1.0 / v_norm)
+        } else {
+            perpendicular(r_hat)
+        }
+    } else {
+        nx
+    };
+    let w = cross(r_hat, v);
+    let phi = [
+        dot(nx, ny),
+        dot(r_hat, nx),
+        dot(r_hat, ny),
+        dot(ny, v),
+        dot(ny, w),
+        dot(r, nx),
+        dot(r, cross(ny, nx)),
+        dist,
+        spread(&s.covariances[x], r_hat),
+        spread(&s.covariances[y], r_hat),
+    ];
+    let n = layout.width() - 3;
+    out[3..].copy_from_slice(&phi[..n]);
+}
+
+/// Kernel inputs (rows.len() x k x layout.width(), row-major) of the segments `rows`.
+pub fn kernel_inputs(s: &Segments, rows: &[usize], layout: KernelLayout) -> Result<Vec<f32>> {
+    let n = s.centres.len();
+    if s.normals.len() != n || s.covariances.len() != n || s.k == 0 || s.neighbours.len() != n * s.k {
+        return Err(Error::invalid(format!(
+            "{n} centres need as many normals and covariances and k > 0 neighbours each \
+             (got {} normals, {} covariances, {} neighbour indices for k = {})",
+            s.normals.len(),
+            s.covariances.len(),
+            s.neighbours.len(),
+            s.k
+        )));
+    }
+    if let Some(bad) = s.neighbours.iter().find(|&&j| j as usize >= n) {
+        return Err(Error::invalid(format!("neighbour index {bad} is out of range for {n} segments")));
+    }
+    if let Some(bad) = rows.iter().find(|&&x| x >= n) {
+        return Err(Error::invalid(format!("row {bad} is out of range for {n} segments")));
+    }
+    let d = layout.width();
+    let mut out = vec![0.0f32; rows.len() * s.k * d];
+    out.par_chunks_mut(s.k * d).zip(rows.par_iter()).for_each(|(block, &x)| {
+        for (slot, &y) in block.chunks_exact_mut(d).zip(&s.neighbours[x * s.k..(x + 1) * s.k]) {
+            pair(s, x, y as usize, layout, slot);
+        }
+    });
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FULL: KernelLayout = KernelLayout { view_invariant: true, directional_variances: true };
+
+    type Two = ([[f32; 3]; 2], [[f32; 3]; 2], [[f32; 9]; 2]);
+
+    fn two_segments() -> Two {
+        let centres = [[0.0, 0.0, 0.0], [1.0, 0.0, 1.0]];
+        let normals = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]];
+        let covariances =
+            [[4.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], [0.25, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 9.0]];
+        (centres, normals, covariances)
+    }
+
+    #[test]
+    fn pair_features_match_hand_computed_values() {
+        let (centres, normals, covariances) = two_segments();
+        let s = Segments {
+            centres: &centres,
+            normals: &normals,
+            covariances: &covariances,
+            neighbours: &[0, 1, 1, 0],
+            k: 2,
+        };
+        let out = kernel_inputs(&s, &[0, 1], FULL).unwrap();
+        let s2 = 2f32.sqrt();
+        // x = 0, y = 1: r = (1, 0, 1), r^ = r/sqrt2, v = (-1, 0, 1)/sqrt2, w = r^ x v = (0, -1, 0).
+        let expected = [1.0, 0.0, 1.0, 0.0, 1.0 / s2, 0.0, 0.0, -1.0, 1.0, 1.0, s2, 2.5f32.sqrt(), 4.625f32.sqrt()];
+        for (a, b) in out[13..26].iter().zip(expected) {
+            assert!((a - b).abs() < 1e-6, "{:?}", &out[13..26]);
+        }
+        // The segment itself: r = 0, so only n_x.n_y and n_y.v (v = n_x) are non-zero.
+        assert_eq!(&out[..13], &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        // Row 1 sees row 0 at -r.
+        assert_eq!(&out[39..42], &[-1.0, 0.0, -1.0]);
+        // The ablations keep a prefix.
+        let short = KernelLayout { view_invariant: true, directional_variances: false };
+        let out_short = kernel_inputs(&s, &[0], short).unwrap();
+        assert_eq!(&out_short[11..22], &out[13..24]);
+        let rel = kernel_inputs(&s, &[0], KernelLayout { view_invariant: false, directional_variances: true }).unwrap();
+        assert_eq!(rel, vec![0.0, 0.0, 0.0, 1.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn a_normal_along_the_offset_gets_a_perpendicular_frame() {
+        let centres = [[0.0, 0.0, 0.0], [0.0, 0.0, 2.0]];
+        let normals = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]];
+        let cov = [[0.0; 9]; 2];
+        let s = Segments { centres: &centres, normals: &normals, covariances: &cov, neighbours: &[0, 1, 1, 0], k: 2 };
+        let out = kernel_inputs(&s, &[0], FULL).unwrap();
+        // r^ = z = n_x: v falls back to the x axis, w = z x x = y.
+        let phi = &out[16..26];
+        assert!(phi.iter().all(|v| v.is_finite()));
+        assert_eq!(phi[3], 1.0, "n_y.v with v = x"); // n_y = x
+        assert_eq!(phi[4], 0.0, "n_y.w with w = y");
+    }
+
+    #[test]
+    fn bad_inputs_are_refused() {
+        let (centres, normals, covariances) = two_segments();
+        let s = Segments {
+            centres: &centres,
+            normals: &normals,
+            covariances: &covariances,
+            neighbours: &[0, 2, 1, 0],
+            k: 2,
+        };
+        assert!(kernel_inputs(&s, &[0], FULL).unwrap_err().to_string().contains("neighbour index 2"));
+        let s = Segments { neighbours: &[0, 1, 1, 0], ..s };
+        assert!(kernel_inputs(&s, &[5], FULL).unwrap_err().to_string().contains("row 5"));
+        let s = Segments { neighbours: &[0, 1, 1], ..s };
+        assert!(kernel_inputs(&s, &[0], FULL).is_err());
+    }
+}
