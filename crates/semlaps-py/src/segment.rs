@@ -8,6 +8,7 @@ use pyo3::types::PyDict;
 
 use semlaps_core::segment::{
     felzenszwalb, incremental, metrics, pair_features, qpos, supervoxel, table, Graph, MergeRule, QposConfig,
+    TableCache,
 };
 
 use crate::run;
@@ -317,6 +318,8 @@ type Assignments<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<u32>>);
 #[pyclass(module = "semlaps._core")]
 pub struct IncrementalQpos {
     inner: incremental::IncrementalQpos,
+    /// Rows of earlier tables, reused while their segments and map blocks are unchanged.
+    table_cache: TableCache,
 }
 
 #[pymethods]
@@ -332,7 +335,8 @@ impl IncrementalQpos {
         min_size: Option<u32>,
     ) -> PyResult<Self> {
         let cfg = config(expected_size, merge_rule, true, nu, eps, min_size)?;
-        Ok(IncrementalQpos { inner: incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)? })
+        let inner = incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)?;
+        Ok(IncrementalQpos { inner, table_cache: TableCache::default() })
     }
 
     #[getter]
@@ -382,16 +386,18 @@ impl IncrementalQpos {
     /// The segment table of the live map `map` (the one this QPOS follows): `ids` (S,)
     /// uint32 ascending, then the rows of `segment_table_voxels` in that order (`knn`
     /// holds row indices; `adjacency` is empty). Fewer than `k` segments: ValueError.
+    /// Segments that did not change, in map blocks that did not change, since the last
+    /// table of the same map are not read again.
     #[pyo3(signature = (map, k=64))]
     fn table<'py>(
-        &self,
+        &mut self,
         py: Python<'py>,
         map: PyRef<'py, crate::map::VoxelMap>,
         k: usize,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let inner = &self.inner;
+        let (inner, cache) = (&self.inner, &mut self.table_cache);
         let vmap = &map.map;
-        let (ids, t) = run(py, || inner.table(vmap, k))?;
+        let (ids, t) = run(py, || inner.table_cached(vmap, k, cache))?;
         let d = table_dict(py, t)?;
         d.set_item("ids", Array1::from_vec(ids).into_pyarray(py))?;
         Ok(d)

@@ -198,6 +198,8 @@ pub fn voxel_index(x: usize, y: usize, z: usize) -> usize {
 }
 
 pub struct VoxelMap {
+    /// Distinct for every map made in this process (caches of derived data check it).
+    id: u64,
     config: MapConfig,
     index: FxHashMap<BlockKey, u32>,
     keys: Vec<BlockKey>,
@@ -209,7 +211,9 @@ pub struct VoxelMap {
 impl VoxelMap {
     pub fn new(config: MapConfig) -> Result<Self> {
         config.validate()?;
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         Ok(VoxelMap {
+            id: NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             config,
             index: FxHashMap::default(),
             keys: Vec::new(),
@@ -217,6 +221,11 @@ impl VoxelMap {
             frames: 0,
             revision: 0,
         })
+    }
+
+    /// An identity distinct for every map made in this process (a loaded map gets a new one).
+    pub fn id(&self) -> u64 {
+        self.id
     }
 
     pub fn config(&self) -> &MapConfig {

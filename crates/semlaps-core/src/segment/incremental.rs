@@ -128,6 +128,8 @@ struct Segment {
     stats: SegmentStats,
     /// (block, elements of this segment in it).
     blocks: Vec<(u32, u32)>,
+    /// The update that last created or changed this segment.
+    generation: u64,
 }
 
 impl Segment {
@@ -209,6 +211,8 @@ pub struct IncrementalQpos {
     segments: Vec<Segment>,
     live: usize,
     elements: usize,
+    /// Updates applied so far.
+    updates: u64,
 }
 
 fn split(v: &Voxel) -> (BlockKey, u16) {
@@ -259,6 +263,7 @@ impl IncrementalQpos {
             segments: Vec::new(),
             live: 0,
             elements: 0,
+            updates: 0,
         })
     }
 
@@ -287,6 +292,12 @@ impl IncrementalQpos {
     }
 
     /// The elements of segment `id`, block by block: (block key, voxel indices in the block).
+    /// The update that last created or changed segment `id` (0 if it does not exist):
+    /// while it stays the same, so do the segment's elements.
+    pub fn generation(&self, id: u32) -> u64 {
+        self.segments.get(id as usize).map_or(0, |s| if s.stats.count > 0 { s.generation } else { 0 })
+    }
+
     pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, impl Iterator<Item = usize> + '_)> + '_ {
         self.segments.get(id as usize).into_iter().flat_map(move |s| {
             s.blocks.iter().map(move |&(b, _)| {
@@ -716,6 +727,10 @@ impl IncrementalQpos {
             }
         }
         self.live = self.live + changes.created.len() - changes.removed.len();
+        self.updates += 1;
+        for &id in changes.created.iter().chain(&changes.changed) {
+            self.segments[id as usize].generation = self.updates;
+        }
         Ok(changes)
     }
 }

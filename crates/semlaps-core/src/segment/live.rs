@@ -10,22 +10,65 @@ use super::table::{nearest_segments, SegmentTable};
 use crate::map::VoxelMap;
 use crate::{Error, Result};
 
+/// A segment's mean colour and mean class probabilities, read from the map.
+type MapMeans = ([f64; 3], Vec<f64>);
+
+/// Mean colours and probabilities from earlier tables of one map, per segment id: a row
+/// is reused while its segment keeps its generation and none of the map blocks it lies
+/// in has changed since. Reading every segment's voxels from the map was most of the
+/// table's time, and the segments out of view do not change between key-frames.
+#[derive(Clone, Debug, Default)]
+pub struct TableCache {
+    /// The map (`VoxelMap::id`) and its revision when the rows were read.
+    map: Option<(u64, u64)>,
+    /// Per segment id: its generation and means.
+    rows: Vec<Option<(u64, MapMeans)>>,
+    reused: usize,
+}
+
+impl TableCache {
+    /// Rows the last table took from the cache.
+    pub fn reused(&self) -> usize {
+        self.reused
+    }
+}
+
 impl IncrementalQpos {
     /// The segment ids (ascending) and their table, rows in that order; `knn` holds row
     /// indices and `adjacency` is left empty. Fewer than `k` segments is an error.
     pub fn table(&self, map: &VoxelMap, k: usize) -> Result<(Vec<u32>, SegmentTable)> {
+        self.table_cached(map, k, &mut TableCache::default())
+    }
+
+    /// `table`, reading from the map only the segments that `cache` (filled by earlier
+    /// calls for the same map) does not hold up to date. The result is the same.
+    pub fn table_cached(&self, map: &VoxelMap, k: usize, cache: &mut TableCache) -> Result<(Vec<u32>, SegmentTable)> {
         let ids = self.segment_ids();
         if k == 0 || k > ids.len() {
             return Err(Error::invalid(format!("k = {k} neighbours asked for, but there are {} segments", ids.len())));
         }
         let c = map.config().num_classes;
-        let rows: Vec<_> = ids
+        let since = match cache.map {
+            Some((id, revision)) if id == map.id() && revision <= map.revision() => Some(revision),
+            _ => None,
+        };
+        let cached = |id: u32| -> Option<MapMeans> {
+            let since = since?;
+            let (generation, means) = cache.rows.get(id as usize)?.as_ref()?;
+            let fresh = *generation == self.generation(id)
+                && self.members(id).all(|(key, _)| map.block(&key).is_some_and(|b| b.updated <= since));
+            fresh.then(|| means.clone())
+        };
+        let rows: Vec<(bool, MapMeans)> = ids
             .par_iter()
-            .map(|id| {
+            .map(|&id| {
+                if let Some(row) = cached(id) {
+                    return (true, row);
+                }
                 let mut colour = [0.0f64; 3];
                 let mut probs = vec![0.0f64; c];
                 let mut n = 0usize;
-                for (key, voxels) in self.members(*id) {
+                for (key, voxels) in self.members(id) {
                     let b = map.block(&key);
                     for i in voxels {
                         n += 1;
@@ -40,19 +83,26 @@ impl IncrementalQpos {
                     }
                 }
                 let n = n.max(1) as f64;
-                (colour.map(|x| x / n), probs.into_iter().map(|x| x / n).collect::<Vec<f64>>())
+                (false, (colour.map(|x| x / n), probs.into_iter().map(|x| x / n).collect::<Vec<f64>>()))
             })
             .collect();
+        cache.map = Some((map.id(), map.revision()));
+        cache.reused = rows.iter().filter(|r| r.0).count();
+        cache.rows.clear();
         let mut t = SegmentTable { classes: c, k, ..Default::default() };
-        for (id, (colour, probs)) in ids.iter().zip(rows) {
-            let s = self.stats(*id).expect("listed segment");
+        for (&id, (_, (colour, probs))) in ids.iter().zip(rows) {
+            let s = self.stats(id).expect("listed segment");
             t.counts.push(s.count);
             t.centroids.push(s.mean().into());
             let cov = s.covariance();
             t.covariances.push(std::array::from_fn(|i| cov[(i / 3, i % 3)]));
             t.normals.push(s.normal().into());
             t.colors.push(colour);
-            t.probs.extend(probs);
+            t.probs.extend(&probs);
+            if cache.rows.len() <= id as usize {
+                cache.rows.resize(id as usize + 1, None);
+            }
+            cache.rows[id as usize] = Some((self.generation(id), (colour, probs)));
         }
         t.knn = nearest_segments(&t.centroids, k);
         Ok((ids, t))
@@ -103,5 +153,41 @@ mod tests {
         assert!(live.probs.iter().zip(&full.probs).all(|(a, b)| (a - b).abs() < 1e-6));
         assert_eq!(live.knn, full.knn);
         assert!(qpos.table(&map, ids.len() + 1).is_err());
+    }
+
+    #[test]
+    fn cached_tables_equal_fresh_ones() {
+        use crate::map::ProbabilityImage;
+        use crate::segment::live::TableCache;
+        // A long wall walked along: blocks leave the view, their segments come from the cache.
+        let k = Intrinsics::new(60.0, 60.0, 39.5, 29.5, 80, 60).unwrap();
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let mut qpos = IncrementalQpos::new(QposConfig { expected_size: 30.0, ..Default::default() }, 9.0).unwrap();
+        let mut cache = TableCache::default();
+        let depth: Vec<f32> = (0..80 * 60).map(|i| 1.0 + 0.002 * (i % 80) as f32).collect();
+        let colour: Vec<u8> = (0..80 * 60 * 3).map(|i| (i % 251) as u8).collect();
+        let mut reused = 0;
+        for step in 0..12 {
+            let pose = Isometry3::translation(0.1 * step as f64, 0.0, 0.0);
+            let before = map.revision();
+            map.integrate(&depth, Some(&colour), &k, &pose).unwrap();
+            let probs: Vec<f32> = (0..80 * 60 * 21).map(|i| ((i * 7 + step) % 13) as f32 + 0.5).collect();
+            let img = ProbabilityImage { data: &probs, width: 80, height: 60, classes: 21 };
+            map.fuse(&img, &depth, &k, &pose, 0.05).unwrap();
+            qpos.update_from_map(&map, before, 1.0).unwrap();
+            if qpos.segment_count() < 4 {
+                continue;
+            }
+            let (ids, fresh) = qpos.table(&map, 4).unwrap();
+            let (cached_ids, cached) = qpos.table_cached(&map, 4, &mut cache).unwrap();
+            assert_eq!(ids, cached_ids);
+            assert_eq!((&fresh.colors, &fresh.probs, &fresh.counts), (&cached.colors, &cached.probs, &cached.counts));
+            assert_eq!(fresh.knn, cached.knn);
+            reused += cache.reused();
+        }
+        assert!(reused > 100, "the cache served {reused} rows");
+        // Another map is never served from this cache.
+        let other = VoxelMap::new(MapConfig::default()).unwrap();
+        assert_ne!(other.id(), map.id());
     }
 }

@@ -25,4 +25,5 @@ pub mod table;
 mod union_find;
 
 pub use graph::Graph;
+pub use live::TableCache;
 pub use qpos::{MergeRule, QposConfig};
