@@ -76,10 +76,10 @@ def open_session(path: Path, device: str = "cpu", threads: int | None = None) ->
     options.log_severity_level = 3  # the splat warp's If nodes make ORT warn about shapes
     if threads is not None:
         options.intra_op_num_threads = threads
-    # Idle ORT threads would otherwise spin after each run and take the cores from the
-    # native stages (fusion, QPOS) that come next: on 2 cores, fusion and QPOS ran
-    # 10-30 % slower in benches/pipeline.py with spinning on.
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # ORT threads spin within a run (many small ops) but stop when it returns: spinning on
+    # after it took the cores from the native stages (fusion, QPOS) that come next, and
+    # no spinning at all slowed the LPN (benches/pipeline.py, 2 cores).
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     try:
         return ort.InferenceSession(str(path), options, providers=available_providers(device))
     except Exception as e:  # onnxruntime raises its own exception types for bad files
