@@ -66,4 +66,8 @@ def map_segments(vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, k: int) -> M
     ids = table["ids"].astype(np.int64)
     voxels, seg = qpos.assignments(sort=False)
     centers = ((voxels + 0.5) * vmap.voxel_size).astype(np.float32)
-    return MapSegments(ids, segconv_inputs(table), table["counts"], voxels, centers, np.searchsorted(ids, seg))
+    # Row of each voxel's segment: a lookup table by id (a gather) rather than a binary
+    # search per voxel, which was 2 ms for 100k voxels.
+    row_of = np.zeros(int(ids[-1]) + 1, np.int64)
+    row_of[ids] = np.arange(len(ids))
+    return MapSegments(ids, segconv_inputs(table), table["counts"], voxels, centers, row_of[seg])
