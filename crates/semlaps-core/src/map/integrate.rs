@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use super::{blocks_in_image_order, nearest_pixel, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
+use super::{blocks_in_image_order, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -98,26 +98,35 @@ impl VoxelMap {
                     + tr;
                 let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
                 let mut any = false;
+                let (w_f, h_f) = (w as f32, h as f32);
                 for z in 0..BLOCK_SIDE {
                     for y in 0..BLOCK_SIDE {
+                        // A row of voxels projected in one branch-free pass (it vectorises),
+                        // then updated where the projection landed on a valid pixel.
+                        // Camera coordinates stepped along the block's axes (no matrix product per voxel).
+                        let row = c0 + ay * y as f32 + az * z as f32;
+                        let mut cam_z = [0f32; BLOCK_SIDE];
+                        let mut pix = [u32::MAX; BLOCK_SIDE];
                         for x in 0..BLOCK_SIDE {
-                            // Camera coordinates stepped along the block's axes (no matrix product per voxel).
-                            let c = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
-                            if c.z <= 1e-6 {
+                            let c = row + ax * x as f32;
+                            let iz = 1.0 / c.z;
+                            let u = fx * c.x * iz + cx + 0.5;
+                            let v = fy * c.y * iz + cy + 0.5;
+                            let inside = c.z > 1e-6 && u >= 0.0 && u < w_f && v >= 0.0 && v < h_f;
+                            cam_z[x] = c.z;
+                            let p = (v as u32).wrapping_mul(w as u32).wrapping_add(u as u32);
+                            pix[x] = if inside { p } else { u32::MAX };
+                        }
+                        for x in 0..BLOCK_SIDE {
+                            if pix[x] == u32::MAX {
                                 continue;
                             }
-                            let iz = 1.0 / c.z;
-                            let (Some(u), Some(v)) =
-                                (nearest_pixel(fx * c.x * iz + cx, w), nearest_pixel(fy * c.y * iz + cy, h))
-                            else {
-                                continue;
-                            };
-                            let pix = v * w + u;
+                            let pix = pix[x] as usize;
                             let d = depth[pix];
                             if !valid(d) {
                                 continue;
                             }
-                            let sdf = d - c.z;
+                            let sdf = d - cam_z[x];
                             if sdf < -trunc {
                                 continue; // behind the surface: unknown
                             }
