@@ -189,6 +189,27 @@ def test_onnx_export_matches_torch_for_any_number_of_segments(tmp_path):
         rt(empty)
 
 
+def test_exports_of_another_format_are_refused(tmp_path):
+    """An export from before the graph took native kernel inputs (format
+    semlaps-segconv-onnx) is refused with a message, not run with wrong inputs."""
+    import json
+
+    import onnx
+
+    from semlaps.runtime import ModelError
+    from semlaps.runtime.segconv import DEFAULT_MODEL, SegConvRuntime
+
+    model = onnx.load(DEFAULT_MODEL)
+    entry = next(p for p in model.metadata_props if p.key == "semlaps")
+    meta = json.loads(entry.value)
+    assert meta["format"] == "semlaps-segconv-onnx/2"
+    meta["format"] = "semlaps-segconv-onnx"
+    entry.value = json.dumps(meta)
+    onnx.save(model, tmp_path / "old.onnx")
+    with pytest.raises(ModelError, match="older version"):
+        SegConvRuntime(tmp_path / "old.onnx")
+
+
 def _inputs(n: int, k: int, seed: int):
     import numpy as np
 
