@@ -193,7 +193,7 @@ class SegConvNet(nn.Module):
         gives the positions of rows[l + 1] within rows[L] (found here when not given;
         the ONNX graph takes them as inputs). Returns the logits of rows[L] and the
         updated caches."""
-        # Kernel inputs come for the last (largest) row set; earlier layers take theirs
+        # kernel_in covers the last (largest) row set; earlier layers take theirs
         # by position: rows[l] lies within rows[L], both ascending.
         last = rows[-1]
         x = self._inputs(features[rows[0]])
