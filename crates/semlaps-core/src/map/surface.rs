@@ -90,22 +90,25 @@ impl VoxelMap {
             self.block(&k)
         });
         let s = BLOCK_SIDE as i64;
-        for z in 0..BLOCK_SIDE {
-            for y in 0..BLOCK_SIDE {
-                for x in 0..BLOCK_SIDE {
-                    let i = voxel_index(x, y, z);
-                    let t = block.tsdf[i];
-                    if block.weight[i] < min_weight || t.abs() >= MAX_SURFACE_TSDF {
-                        continue;
-                    }
+        // The candidates (observed, near zero) first, as bit masks of 64 voxels: a pass
+        // that vectorises, where testing every voxel on its own branched on each.
+        for (run, (w, t)) in block.weight.chunks_exact(64).zip(block.tsdf.chunks_exact(64)).enumerate() {
+            let mut bits = 0u64;
+            for j in 0..64 {
+                bits |= (((w[j] >= min_weight) & (t[j].abs() < MAX_SURFACE_TSDF)) as u64) << j;
+            }
+            while bits != 0 {
+                let i = run * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
+                let t = block.tsdf[i];
+                let nb = Self::neighbours(block, &faces, [x, y, z], min_weight);
+                if !at_crossing(&nb, t) {
+                    continue;
+                }
+                if let Some(n) = gradient(&nb, t) {
                     let v = [key[0] as i64 * s + x as i64, key[1] as i64 * s + y as i64, key[2] as i64 * s + z as i64];
-                    let nb = Self::neighbours(block, &faces, [x, y, z], min_weight);
-                    if !at_crossing(&nb, t) {
-                        continue;
-                    }
-                    if let Some(n) = gradient(&nb, t) {
-                        f(i, v, n);
-                    }
+                    f(i, v, n);
                 }
             }
         }

@@ -147,18 +147,33 @@ impl Graph {
 
     /// Edge indices sorted by ascending weight (ties by endpoints: deterministic).
     pub fn sorted_edges(&self) -> Vec<usize> {
-        let mut order: Vec<usize> = (0..self.edges.len()).collect();
-        order.sort_unstable_by(|&a, &b| {
-            let (ea, eb) = (&self.edges[a], &self.edges[b]);
-            ea.2.total_cmp(&eb.2).then((ea.0, ea.1).cmp(&(eb.0, eb.1)))
-        });
-        order
+        // Sorting (key, index) pairs is several times faster than sorting indices through
+        // a comparator that looks the edges up. The key orders as `f64::total_cmp` does.
+        let total_order = |w: f64| {
+            let b = w.to_bits() as i64;
+            b ^ (((b >> 63) as u64) >> 1) as i64
+        };
+        let mut keyed: Vec<(i64, u64, u32)> = self
+            .edges
+            .iter()
+            .enumerate()
+            .map(|(k, &(i, j, w))| (total_order(w), ((i as u64) << 32) | j as u64, k as u32))
+            .collect();
+        keyed.sort_unstable();
+        keyed.into_iter().map(|e| e.2 as usize).collect()
+    }
+
+    /// Elements with the given edges (pairs i < j, each once); normals are normalised as
+    /// in `from_voxels`.
+    pub(crate) fn from_pairs(positions: Vec<[f64; 3]>, normals: &[[f64; 3]], pairs: Vec<(u32, u32)>) -> Result<Graph> {
+        Ok(Graph::with_edges(positions, check_normals(normals)?, pairs))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{RngExt, SeedableRng};
 
     #[test]
     fn weights_follow_karpathy() {
@@ -170,6 +185,28 @@ mod tests {
         assert!((edge_weight(&[0.0; 3], &up, &[0.0, -1.0, 0.0], &tilted) - d).abs() < 1e-12);
         assert_eq!(edge_weight(&[0.0; 3], &up, &[1.0, 0.0, 0.0], &up), 0.0);
         assert_eq!(edge_weight(&[0.0; 3], &[0.0; 3], &[1.0, 0.0, 0.0], &up), 1.0);
+    }
+
+    #[test]
+    fn sorted_edges_order_by_weight_then_endpoints() {
+        // Many ties (zero, one, repeated values) and edges listed in no particular order.
+        let weights = [0.0, 1.0, 0.25, 0.0, 1e-9, 0.25, 2.0, 1.0, 0.0];
+        let mut g = Graph { positions: vec![[0.0; 3]; 40], normals: vec![[0.0; 3]; 40], edges: Vec::new() };
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        for _ in 0..300 {
+            let (i, j) = (rng.random_range(0..39u32), rng.random_range(0..40u32));
+            let (i, j) = (i.min(j), i.max(j) + u32::from(i == j));
+            if !g.edges.iter().any(|e| (e.0, e.1) == (i, j)) {
+                g.edges.push((i, j, weights[rng.random_range(0..weights.len())]));
+            }
+        }
+        let mut want: Vec<usize> = (0..g.edges.len()).collect();
+        want.sort_by(|&a, &b| {
+            let (ea, eb) = (&g.edges[a], &g.edges[b]);
+            ea.2.total_cmp(&eb.2).then((ea.0, ea.1).cmp(&(eb.0, eb.1)))
+        });
+        assert!(g.edges.len() > 100);
+        assert_eq!(g.sorted_edges(), want);
     }
 
     #[test]

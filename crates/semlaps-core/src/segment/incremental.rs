@@ -245,6 +245,52 @@ static NEIGHBOURS: [[u32; 26]; BLOCK_VOXELS] = {
     t
 };
 
+/// Whether all 26 neighbours of each voxel lie in its own block.
+static INSIDE_BLOCK: [bool; BLOCK_VOXELS] = {
+    let s = BLOCK_SIDE;
+    let mut t = [false; BLOCK_VOXELS];
+    let mut l = 0;
+    while l < BLOCK_VOXELS {
+        let (x, y, z) = (l % s, (l / s) % s, l / (s * s));
+        t[l] = x > 0 && x < s - 1 && y > 0 && y < s - 1 && z > 0 && z < s - 1;
+        l += 1;
+    }
+    t
+};
+
+/// Index offsets of the 26 neighbours of a voxel inside its block (same order as `NEIGHBOURS`).
+static INNER_OFFSETS: [isize; 26] = {
+    let s = BLOCK_SIDE as isize;
+    let mut t = [0isize; 26];
+    let (mut k, mut i) = (0, 0);
+    while i < 27 {
+        if i != 13 {
+            t[k] = (i % 3 - 1) + s * ((i / 3) % 3 - 1) + s * s * (i / 9 - 1);
+            k += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
+/// Segments other than `exclude` among `ids` (NONE: no element), ascending and without
+/// repeats, into `out`.
+#[inline]
+fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
+    out.clear();
+    // Most elements (the interior of a segment) have no other segment around: one
+    // branch-free pass finds out.
+    if !ids.iter().fold(false, |any, &id| any | ((id != NONE) & (id != exclude))) {
+        return;
+    }
+    for &id in ids {
+        if id != NONE && id != exclude && !out.contains(&id) {
+            out.push(id);
+        }
+    }
+    out.sort_unstable();
+}
+
 /// Slot of the empty block that stands for every block not (yet) holding elements, so
 /// neighbour lookups need no branch.
 const NO_BLOCK: u32 = 0;
@@ -336,14 +382,45 @@ impl IncrementalQpos {
     fn neighbour_segments(&self, b: u32, local: u16, exclude: u32, out: &mut Vec<u32>) {
         out.clear();
         let blk = &self.blocks[b as usize];
-        for &n in &NEIGHBOURS[local as usize] {
-            let nb = blk.window[(n >> 16) as usize];
-            let id = self.blocks[nb as usize].segment[(n & 0xffff) as usize];
-            if id != NONE && id != exclude && !out.contains(&id) {
-                out.push(id);
+        let l = local as usize;
+        let mut ids = [NONE; 26];
+        if INSIDE_BLOCK[l] {
+            // All 26 neighbours are in this block: fixed index offsets.
+            for (id, &d) in ids.iter_mut().zip(&INNER_OFFSETS) {
+                *id = blk.segment[(l as isize + d) as usize];
+            }
+        } else {
+            for (id, &n) in ids.iter_mut().zip(&NEIGHBOURS[l]) {
+                let nb = blk.window[(n >> 16) as usize];
+                *id = self.blocks[nb as usize].segment[(n & 0xffff) as usize];
             }
         }
-        out.sort_unstable();
+        distinct_segments(&ids, exclude, out);
+    }
+
+    /// The 26-neighbour pairs (i < j) among `voxels` (block, voxel, _), none of which is
+    /// an element yet: found through the block windows, by marking them in their blocks'
+    /// segment arrays for the while (the marks are cleared before returning).
+    fn pairs_among(&mut self, voxels: &[(u32, u16, u32)]) -> Vec<(u32, u32)> {
+        const MARK: u32 = 1 << 31;
+        for (k, &(b, l, _)) in voxels.iter().enumerate() {
+            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], NONE);
+            self.blocks[b as usize].segment[l as usize] = MARK | k as u32;
+        }
+        let mut pairs = Vec::with_capacity(voxels.len() * 8);
+        for (k, &(b, l, _)) in voxels.iter().enumerate() {
+            let blk = &self.blocks[b as usize];
+            for &n in &NEIGHBOURS[l as usize] {
+                let id = self.blocks[blk.window[(n >> 16) as usize] as usize].segment[(n & 0xffff) as usize];
+                if id != NONE && id & MARK != 0 && (id & !MARK) > k as u32 {
+                    pairs.push((k as u32, id & !MARK));
+                }
+            }
+        }
+        for &(b, l, _) in voxels {
+            self.blocks[b as usize].segment[l as usize] = NONE;
+        }
+        pairs
     }
 
     fn block_slot(&mut self, key: BlockKey) -> u32 {
@@ -508,11 +585,15 @@ impl IncrementalQpos {
         // New voxels are taken in global (x, y, z) order: growing segments sweep across
         // block borders. Block by block grew blocky segments (OSE 1.7 -> 2.7 % on the
         // qpos bench).
-        fresh.sort_by_key(|&(b, l, _)| self.blocks[b as usize].voxel(l));
-        // 2. New voxels join a bordering segment when cheap enough.
+        let mut fresh: Vec<(Voxel, u32, u16, u32)> =
+            fresh.into_iter().map(|(b, l, i)| (self.blocks[b as usize].voxel(l), b, l, i)).collect();
+        fresh.sort_unstable(); // voxels are distinct
+                               // 2. New voxels join a bordering segment when cheap enough. Cost models are kept
+                               //    until their segment grows.
         let mut rest: Vec<(u32, u16, u32)> = Vec::new();
         let mut candidates = Vec::new();
-        for (b, local, i) in fresh {
+        let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
+        for (_, b, local, i) in fresh {
             self.neighbour_segments(b, local, NONE, &mut candidates);
             let (c, n) = (&centers[i as usize], &normals[i as usize]);
             let mut best: Option<(f64, u32)> = None;
@@ -521,7 +602,8 @@ impl IncrementalQpos {
                 if st.count == 0 || !self.accepts_growth(st.count) {
                     continue;
                 }
-                let cost = self.cost(st, c, n);
+                let model = models[id as usize].get_or_insert_with(|| st.cost_model(self.cfg.eps, self.cfg.nu));
+                let cost = model.cost(c, n);
                 if cost <= self.gate && best.is_none_or(|(bc, _)| cost < bc) {
                     best = Some((cost, id));
                 }
@@ -529,6 +611,7 @@ impl IncrementalQpos {
             match best {
                 Some((_, id)) => {
                     touch(&mut before, &self.segments, id);
+                    models[id as usize] = None;
                     self.add_element(b, local, *c, *n, id);
                 }
                 None => rest.push((b, local, i)),
@@ -540,12 +623,10 @@ impl IncrementalQpos {
         let mut created = Vec::new();
         let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         if !rest.is_empty() {
-            let rest_voxels: Vec<Voxel> = rest.iter().map(|&(b, l, _)| self.blocks[b as usize].voxel(l)).collect();
-            let graph = Graph::from_voxels(
-                &rest_voxels,
-                &rest.iter().map(|r| centers[r.2 as usize]).collect::<Vec<_>>(),
+            let graph = Graph::from_pairs(
+                rest.iter().map(|r| centers[r.2 as usize]).collect(),
                 &rest.iter().map(|r| normals[r.2 as usize]).collect::<Vec<_>>(),
-                26,
+                self.pairs_among(&rest),
             )?;
             let groups = merge_by_size(&graph, &graph.sorted_edges(), &self.cfg);
             let count = groups.iter().max().map_or(0, |&m| m as usize + 1);
@@ -561,11 +642,13 @@ impl IncrementalQpos {
                         let (b, local, i) = rest[k];
                         self.neighbour_segments(b, local, NONE, &mut candidates);
                         for &id in &candidates {
-                            let c = self.cost(
-                                &self.segments[id as usize].stats,
-                                &centers[i as usize],
-                                &normals[i as usize],
-                            );
+                            if models.len() <= id as usize {
+                                models.resize(self.segments.len(), None);
+                            }
+                            let st = &self.segments[id as usize].stats;
+                            let model =
+                                models[id as usize].get_or_insert_with(|| st.cost_model(self.cfg.eps, self.cfg.nu));
+                            let c = model.cost(&centers[i as usize], &normals[i as usize]);
                             if best.is_none_or(|(bc, bid)| c < bc || (c == bc && id < bid)) {
                                 best = Some((c, id));
                             }
@@ -576,6 +659,7 @@ impl IncrementalQpos {
                 let id = match target {
                     Some(id) => {
                         touch(&mut before, &self.segments, id);
+                        models[id as usize] = None;
                         id
                     }
                     None => {
@@ -893,5 +977,40 @@ mod storage_tests {
             truth.retain(|v, _| now.contains_key(v));
             check(&q, &truth);
         }
+    }
+
+    #[test]
+    fn pairs_among_new_voxels_equal_the_graph_of_them() {
+        // Elements in some blocks, and new voxels among and around them (across block
+        // borders, negative coordinates too): the pairs found through the block windows
+        // are the 26-neighbour edges of the graph of the new voxels alone.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
+        let mut taken: BTreeSet<Voxel> = BTreeSet::new();
+        let old: Vec<Voxel> = (0..400).map(|_| [0, 1, 2].map(|_| rng.random_range(-10..10i64))).collect();
+        let old: Vec<Voxel> = old.into_iter().filter(|v| taken.insert(*v)).collect();
+        let blocks: Vec<BlockKey> = old.iter().map(|v| split(v).0).collect::<BTreeSet<_>>().into_iter().collect();
+        let c: Vec<[f64; 3]> = old.iter().map(|v| v.map(|x| x as f64 * 0.02)).collect();
+        q.update(&blocks, &old, &c, &vec![[0.0, 0.0, 1.0]; old.len()]).unwrap();
+        let new: Vec<Voxel> = (0..600).map(|_| [0, 1, 2].map(|_| rng.random_range(-12..12i64))).collect();
+        let new: Vec<Voxel> = new.into_iter().filter(|v| taken.insert(*v)).collect();
+        let slots: Vec<(u32, u16, u32)> = new
+            .iter()
+            .map(|v| {
+                let (key, local) = split(v);
+                (q.block_slot(key), local, 0)
+            })
+            .collect();
+        let mut pairs = q.pairs_among(&slots);
+        pairs.sort_unstable();
+        let c: Vec<[f64; 3]> = new.iter().map(|v| v.map(|x| x as f64 * 0.02)).collect();
+        let graph = Graph::from_voxels(&new, &c, &vec![[0.0, 0.0, 1.0]; new.len()], 26).unwrap();
+        let mut want: Vec<(u32, u32)> = graph.edges.iter().map(|e| (e.0, e.1)).collect();
+        want.sort_unstable();
+        assert!(want.len() > 100, "{} pairs", want.len());
+        assert_eq!(pairs, want);
+        // The marks are gone: the blocks hold exactly the old elements.
+        assert_eq!(q.element_count(), old.len());
+        assert!(q.blocks.iter().all(|b| b.segment.iter().all(|&id| id == NONE || (id as usize) < q.segments.len())));
     }
 }
