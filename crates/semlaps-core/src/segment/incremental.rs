@@ -376,26 +376,24 @@ impl IncrementalQpos {
         stats.cost_model(self.cfg.eps, self.cfg.nu).cost(p, n)
     }
 
+    /// The segment ids (NONE: no element) at the 26 neighbours of voxel `local` of block `b`.
+    #[inline]
+    fn neighbour_ids(&self, b: u32, local: u16) -> [u32; 26] {
+        let blk = &self.blocks[b as usize];
+        let l = local as usize;
+        if INSIDE_BLOCK[l] {
+            // All 26 neighbours are in this block: fixed index offsets.
+            INNER_OFFSETS.map(|d| blk.segment[(l as isize + d) as usize])
+        } else {
+            NEIGHBOURS[l].map(|n| self.blocks[blk.window[(n >> 16) as usize] as usize].segment[(n & 0xffff) as usize])
+        }
+    }
+
     /// The segments other than `exclude` of the elements among the 26 neighbours of voxel
     /// `local` of block `b`, ascending and without repeats, into `out`.
     #[inline]
     fn neighbour_segments(&self, b: u32, local: u16, exclude: u32, out: &mut Vec<u32>) {
-        out.clear();
-        let blk = &self.blocks[b as usize];
-        let l = local as usize;
-        let mut ids = [NONE; 26];
-        if INSIDE_BLOCK[l] {
-            // All 26 neighbours are in this block: fixed index offsets.
-            for (id, &d) in ids.iter_mut().zip(&INNER_OFFSETS) {
-                *id = blk.segment[(l as isize + d) as usize];
-            }
-        } else {
-            for (id, &n) in ids.iter_mut().zip(&NEIGHBOURS[l]) {
-                let nb = blk.window[(n >> 16) as usize];
-                *id = self.blocks[nb as usize].segment[(n & 0xffff) as usize];
-            }
-        }
-        distinct_segments(&ids, exclude, out);
+        distinct_segments(&self.neighbour_ids(b, local), exclude, out);
     }
 
     /// The 26-neighbour pairs (i < j) among `voxels` (block, voxel, _), none of which is
@@ -409,9 +407,7 @@ impl IncrementalQpos {
         }
         let mut pairs = Vec::with_capacity(voxels.len() * 8);
         for (k, &(b, l, _)) in voxels.iter().enumerate() {
-            let blk = &self.blocks[b as usize];
-            for &n in &NEIGHBOURS[l as usize] {
-                let id = self.blocks[blk.window[(n >> 16) as usize] as usize].segment[(n & 0xffff) as usize];
+            for id in self.neighbour_ids(b, l) {
                 if id != NONE && id & MARK != 0 && (id & !MARK) > k as u32 {
                     pairs.push((k as u32, id & !MARK));
                 }
@@ -587,9 +583,10 @@ impl IncrementalQpos {
         // qpos bench).
         let mut fresh: Vec<(Voxel, u32, u16, u32)> =
             fresh.into_iter().map(|(b, l, i)| (self.blocks[b as usize].voxel(l), b, l, i)).collect();
-        fresh.sort_unstable(); // voxels are distinct
-                               // 2. New voxels join a bordering segment when cheap enough. Cost models are kept
-                               //    until their segment grows.
+        fresh.sort_unstable(); // (the voxels are distinct)
+
+        // 2. New voxels join a bordering segment when cheap enough. Cost models are kept
+        //    until their segment grows.
         let mut rest: Vec<(u32, u16, u32)> = Vec::new();
         let mut candidates = Vec::new();
         let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
