@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 from semlaps import _core
 from semlaps.classes import nyu40_to_scannet20
 from semlaps.mapping import integrate_sequence
+from semlaps.segments import map_segments
 from semlaps.synthetic import SyntheticSequence
 
 
@@ -186,3 +187,26 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     mb = _core.segmentation_metrics(batch, truth, classes)
     assert mi["use"] <= 1.1 * mb["use"] and mi["ose"] <= 1.1 * mb["ose"], (mi, mb)
     assert 0.75 * mb["mean_size"] <= mi["mean_size"] <= 1.25 * mb["mean_size"]
+
+
+def test_segment_snapshot_reads_its_voxels_lazily_and_refuses_once_stale():
+    seq = SyntheticSequence(seed=3, frames=9, width=160, height=120, sensor="exact", kind="office")
+    vmap, inc = _core.VoxelMap(), _core.IncrementalQpos(expected_size=20.0)
+    for i in range(0, 8, 2):
+        rev = vmap.revision
+        f = seq[i]
+        vmap.integrate(f.depth, f.intrinsics, f.pose, f.color)
+        inc.update_map(vmap, rev)
+    snap = map_segments(vmap, inc, k=8)
+    stale = map_segments(vmap, inc, k=8)
+    vox, seg = inc.assignments(sort=False)
+    assert np.array_equal(snap.voxels, vox)
+    assert np.array_equal(snap.ids[snap.voxel_segment], seg)
+    assert np.allclose(snap.centers, (vox + 0.5) * vmap.voxel_size)
+    rev = vmap.revision
+    f = seq[8]
+    vmap.integrate(f.depth, f.intrinsics, f.pose, f.color)
+    inc.update_map(vmap, rev)
+    assert np.array_equal(snap.voxels, vox), "a snapshot read before the update keeps its voxels"
+    with pytest.raises(RuntimeError, match="changed after this snapshot"):
+        _ = stale.voxel_segment

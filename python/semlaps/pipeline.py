@@ -31,7 +31,7 @@ from . import _core
 from .datasets.base import Dataset, Frame
 from .mapping import oracle_labeller
 from .meshes import write_mesh
-from .segments import TooFewSegments, map_segments
+from .segments import MapSegments, TooFewSegments, map_segments
 
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv")
 
@@ -174,7 +174,7 @@ class Mapper:
             return None
         probs = self.refiner.update(seg.ids, seg.inputs)
         labels = probs.argmax(axis=1).astype(np.uint8)
-        self.refined = Refined(seg.ids, labels, seg.voxels, seg.centers, seg.voxel_segment)
+        self.refined = Refined(labels, seg)
         self._refined_revision = self.map.revision
         return self.refined
 
@@ -204,15 +204,33 @@ class Mapper:
         return out
 
 
-@dataclass
 class Refined:
-    """SegConvNet's labels of the map's segments, and the surface voxels they cover."""
+    """SegConvNet's labels of the map's segments, and the surface voxels they cover
+    (read when first asked for, see `MapSegments`)."""
 
-    ids: np.ndarray  # (S,) segment ids
-    segment_labels: np.ndarray  # (S,) uint8 class per segment
-    voxels: np.ndarray  # (N, 3) int64 voxel coordinates
-    centers: np.ndarray  # (N, 3) float32 voxel centres
-    voxel_segment: np.ndarray  # (N,) index into ids
+    def __init__(self, segment_labels: np.ndarray, segments: MapSegments):
+        self.segment_labels = segment_labels  # (S,) uint8 class per segment
+        self.segments = segments
+
+    @property
+    def ids(self) -> np.ndarray:
+        """(S,) segment ids."""
+        return self.segments.ids
+
+    @property
+    def voxels(self) -> np.ndarray:
+        """(N, 3) int64 voxel coordinates."""
+        return self.segments.voxels
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(N, 3) float32 voxel centres."""
+        return self.segments.centers
+
+    @property
+    def voxel_segment(self) -> np.ndarray:
+        """(N,) index into ids."""
+        return self.segments.voxel_segment
 
     @property
     def voxel_labels(self) -> np.ndarray:

@@ -4,7 +4,7 @@ builds them without torch."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -42,16 +42,46 @@ class TooFewSegments(ValueError):
     """The map has fewer segments than SegConvNet's K (early in a sequence)."""
 
 
-@dataclass
 class MapSegments:
-    """The segments of a map at one moment."""
+    """The segments of a map at one moment. The voxel arrays (`voxels`, `centers`,
+    `voxel_segment`) are read from the segmenter when first asked for: the pipeline
+    refines on every key-frame but needs them only for its outputs. Asking after the
+    segmenter has changed raises RuntimeError rather than mixing two moments."""
 
-    ids: np.ndarray  # (S,) the segmenter's stable ids, ascending
-    inputs: dict[str, np.ndarray]  # SegConvNet's inputs, rows in the order of `ids`
-    counts: np.ndarray  # (S,) voxels per segment
-    voxels: np.ndarray  # (N, 3) int64 the segmented surface voxels
-    centers: np.ndarray  # (N, 3) float32 their centres
-    voxel_segment: np.ndarray  # (N,) row 0..S-1 of each voxel's segment
+    def __init__(self, vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, ids: np.ndarray,
+                 inputs: dict[str, np.ndarray], counts: np.ndarray):  # fmt: skip
+        self.ids = ids  # (S,) the segmenter's stable ids, ascending
+        self.inputs = inputs  # SegConvNet's inputs, rows in the order of `ids`
+        self.counts = counts  # (S,) voxels per segment
+        self._source = (vmap, qpos, qpos.updates)
+
+    @cached_property
+    def _voxel_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        vmap, qpos, updates = self._source
+        if qpos.updates != updates:
+            raise RuntimeError("the segments changed after this snapshot was taken; take a new one")
+        voxels, seg = qpos.assignments(sort=False)
+        centers = ((voxels + 0.5) * vmap.voxel_size).astype(np.float32)
+        # Row of each voxel's segment: a lookup table by id (a gather) rather than a binary
+        # search per voxel, which was 2 ms for 100k voxels.
+        row_of = np.zeros(int(self.ids[-1]) + 1, np.int64)
+        row_of[self.ids] = np.arange(len(self.ids))
+        return voxels, centers, row_of[seg]
+
+    @property
+    def voxels(self) -> np.ndarray:
+        """(N, 3) int64 the segmented surface voxels."""
+        return self._voxel_arrays[0]
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(N, 3) float32 their centres."""
+        return self._voxel_arrays[1]
+
+    @property
+    def voxel_segment(self) -> np.ndarray:
+        """(N,) row 0..S-1 of each voxel's segment."""
+        return self._voxel_arrays[2]
 
 
 def map_segments(vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, k: int) -> MapSegments:
@@ -63,11 +93,4 @@ def map_segments(vmap: _core.VoxelMap, qpos: _core.IncrementalQpos, k: int) -> M
             f"the map has {qpos.segment_count} segments, fewer than the K = {k} neighbours SegConvNet takes"
         )
     table = qpos.table(vmap, k)
-    ids = table["ids"].astype(np.int64)
-    voxels, seg = qpos.assignments(sort=False)
-    centers = ((voxels + 0.5) * vmap.voxel_size).astype(np.float32)
-    # Row of each voxel's segment: a lookup table by id (a gather) rather than a binary
-    # search per voxel, which was 2 ms for 100k voxels.
-    row_of = np.zeros(int(ids[-1]) + 1, np.int64)
-    row_of[ids] = np.arange(len(ids))
-    return MapSegments(ids, segconv_inputs(table), table["counts"], voxels, centers, row_of[seg])
+    return MapSegments(vmap, qpos, table["ids"].astype(np.int64), segconv_inputs(table), table["counts"])

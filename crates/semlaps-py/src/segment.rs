@@ -349,6 +349,12 @@ impl IncrementalQpos {
         self.inner.element_count()
     }
 
+    /// Updates applied so far (the segments stay as they are while this does).
+    #[getter]
+    fn updates(&self) -> u64 {
+        self.inner.updates()
+    }
+
     /// Applies one map update; returns {"created", "changed", "removed"} segment ids (uint32).
     fn update<'py>(
         &mut self,

@@ -321,6 +321,11 @@ impl IncrementalQpos {
         self.elements
     }
 
+    /// Updates applied so far: while it stays the same, so does every segment.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
     /// Segment of voxel `v`, if it is a surface element.
     pub fn segment_of(&self, v: &Voxel) -> Option<u32> {
         let (key, local) = split(v);
