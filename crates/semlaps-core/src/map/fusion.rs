@@ -301,7 +301,7 @@ mod tests {
     }
 
     #[test]
-    fn label_band_mask_follows_the_distance_field_and_survives_a_reload() {
+    fn voxel_masks_follow_the_distance_field_and_survive_a_reload() {
         // A slanted, bumpy wall seen from a few poses: voxels enter and leave the band.
         let k = Intrinsics::scannet_like(80, 60);
         let mut map = VoxelMap::new(MapConfig::default()).unwrap();
@@ -312,24 +312,28 @@ mod tests {
             map.integrate(&depth, None, &k, &pose).unwrap();
         }
         let band = map.config().label_band();
-        let expected = |b: &crate::map::Block| {
+        let mask = |b: &crate::map::Block, limit: f32, inclusive: bool| {
             let mut bits = [0u64; BLOCK_VOXELS / 64];
             for i in 0..BLOCK_VOXELS {
-                if b.weight[i] > 0.0 && b.tsdf[i].abs() <= band {
+                let t = b.tsdf[i].abs();
+                if b.weight[i] > 0.0 && if inclusive { t <= limit } else { t < limit } {
                     bits[i / 64] |= 1 << (i % 64);
                 }
             }
             bits
         };
+        let expected = |b: &crate::map::Block| mask(b, band, true);
+        let near = |b: &crate::map::Block| mask(b, crate::map::MAX_SURFACE_TSDF, false);
         let (mut set, mut clear) = (0, 0);
         for b in &map.blocks {
             assert_eq!(b.label_band, expected(b));
+            assert_eq!(b.near_surface, near(b));
             set += b.label_band.iter().map(|w| w.count_ones()).sum::<u32>();
             clear += b.weight.iter().filter(|&&w| w > 0.0).count() as u32;
         }
         assert!(set > 0 && (set as f32) < clear as f32 * 0.8, "{set} of {clear} observed voxels in the band");
         let loaded = crate::map::persist::decode(&crate::map::persist::encode(&map)).unwrap();
-        assert!(loaded.blocks.iter().all(|b| b.label_band == expected(b)));
+        assert!(loaded.blocks.iter().all(|b| b.label_band == expected(b) && b.near_surface == near(b)));
     }
 
     #[test]

@@ -137,7 +137,7 @@ impl VoxelMap {
                             let inv = 1.0 / (w_old + 1.0);
                             let fused = (block.tsdf[vi] * w_old + tsdf) * inv;
                             block.tsdf[vi] = fused;
-                            block.set_label_band(vi, fused.abs() <= label_band);
+                            block.set_masks(vi, fused, label_band);
                             if let Some(col) = color {
                                 if sdf < trunc {
                                     let rgb = &col[3 * pix..3 * pix + 3];

@@ -120,9 +120,16 @@ pub struct Block {
     pub labels: Option<Box<LabelStore>>,
     /// Bit i (of word i / 64) is set when voxel i is observed and within the label band,
     /// so that fusion reads 64 bytes per block instead of its whole distance field.
-    /// Integration keeps it; `refresh_label_band` rebuilds it.
+    /// Integration keeps it; `refresh_masks` rebuilds it.
     pub(crate) label_band: [u64; BLOCK_VOXELS / 64],
+    /// The same for observed voxels with |tsdf| < `MAX_SURFACE_TSDF`: the candidates
+    /// for surface voxels, so the surface scan does not read the whole distance field.
+    pub(crate) near_surface: [u64; BLOCK_VOXELS / 64],
 }
+
+/// A real crossing lies within a couple of voxels; beyond half the truncation a sign
+/// change is an artefact (thin structures, noise). Surface voxels lie below this.
+pub(crate) const MAX_SURFACE_TSDF: f32 = 0.5;
 
 /// Class probabilities of a block's labelled voxels: `slot[i]` indexes the `C`-long
 /// runs of `probs` and `observations` (u16::MAX: voxel i has none and keeps the prior).
@@ -159,28 +166,31 @@ impl Block {
             updated: 0,
             labels: None,
             label_band: [0; BLOCK_VOXELS / 64],
+            near_surface: [0; BLOCK_VOXELS / 64],
         })
     }
 
-    /// Rebuilds the label-band mask from the distance field (`band` as in
-    /// `MapConfig::label_band`). Written as a mask per run of 64 voxels, which vectorises.
-    pub(crate) fn refresh_label_band(&mut self, band: f32) {
-        for (word, (w, t)) in
-            self.label_band.iter_mut().zip(self.weight.chunks_exact(64).zip(self.tsdf.chunks_exact(64)))
-        {
-            let mut bits = 0u64;
+    /// Rebuilds the label-band and near-surface masks from the distance field (`band` as
+    /// in `MapConfig::label_band`). Written as masks per run of 64 voxels, which vectorises.
+    pub(crate) fn refresh_masks(&mut self, band: f32) {
+        for (run, (w, t)) in self.weight.chunks_exact(64).zip(self.tsdf.chunks_exact(64)).enumerate() {
+            let (mut in_band, mut near) = (0u64, 0u64);
             for j in 0..64 {
-                bits |= (((w[j] > 0.0) & (t[j].abs() <= band)) as u64) << j;
+                in_band |= (((w[j] > 0.0) & (t[j].abs() <= band)) as u64) << j;
+                near |= (((w[j] > 0.0) & (t[j].abs() < MAX_SURFACE_TSDF)) as u64) << j;
             }
-            *word = bits;
+            self.label_band[run] = in_band;
+            self.near_surface[run] = near;
         }
     }
 
-    /// Sets voxel `i`'s label-band bit to `near`.
+    /// Updates voxel `i`'s mask bits after its distance became `tsdf` (it is observed).
     #[inline]
-    pub(crate) fn set_label_band(&mut self, i: usize, near: bool) {
-        let word = &mut self.label_band[i / 64];
-        *word = (*word & !(1u64 << (i % 64))) | ((near as u64) << (i % 64));
+    pub(crate) fn set_masks(&mut self, i: usize, tsdf: f32, band: f32) {
+        let (word, bit) = (i / 64, 1u64 << (i % 64));
+        let set = |mask: &mut u64, on: bool| *mask = (*mask & !bit) | if on { bit } else { 0 };
+        set(&mut self.label_band[word], tsdf.abs() <= band);
+        set(&mut self.near_surface[word], tsdf.abs() < MAX_SURFACE_TSDF);
     }
 }
 

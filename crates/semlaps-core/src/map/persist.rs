@@ -159,7 +159,7 @@ pub fn decode(data: &[u8]) -> Result<VoxelMap> {
         b.updated = r.u64()?;
         r.f32s(&mut b.tsdf)?;
         r.f32s(&mut b.weight)?;
-        b.refresh_label_band(map.config.label_band());
+        b.refresh_masks(map.config.label_band());
         r.f32s(b.color.as_flattened_mut())?;
         if r.u8()? == 1 {
             let count = r.u32()? as usize;

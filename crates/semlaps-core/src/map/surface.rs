@@ -9,10 +9,6 @@ use rayon::prelude::*;
 use super::mesh::argmax;
 use super::{voxel_index, Block, VoxelMap, BLOCK_SIDE};
 
-/// A real crossing lies within a couple of voxels; beyond half the truncation a sign
-/// change is an artefact (thin structures, noise).
-const MAX_SURFACE_TSDF: f32 = 0.5;
-
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
 pub struct Surface {
@@ -90,16 +86,16 @@ impl VoxelMap {
             self.block(&k)
         });
         let s = BLOCK_SIDE as i64;
-        // The candidates (observed, near zero) first, as bit masks of 64 voxels: a pass
-        // that vectorises, where testing every voxel on its own branched on each.
-        for (run, (w, t)) in block.weight.chunks_exact(64).zip(block.tsdf.chunks_exact(64)).enumerate() {
-            let mut bits = 0u64;
-            for j in 0..64 {
-                bits |= (((w[j] >= min_weight) & (t[j].abs() < MAX_SURFACE_TSDF)) as u64) << j;
-            }
+        // The candidates (observed, near zero) from the block's mask, which integration
+        // keeps: reading the whole distance field was a third of the scan.
+        for (run, &word) in block.near_surface.iter().enumerate() {
+            let mut bits = word;
             while bits != 0 {
                 let i = run * 64 + bits.trailing_zeros() as usize;
                 bits &= bits - 1;
+                if block.weight[i] < min_weight {
+                    continue;
+                }
                 let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
                 let t = block.tsdf[i];
                 let nb = Self::neighbours(block, &faces, [x, y, z], min_weight);
@@ -183,17 +179,20 @@ impl VoxelMap {
     }
 }
 
-/// Runs `scan` on the blocks `order` in parallel, then appends the parts in that order.
+/// Runs `scan` on the blocks `order` in parallel, appending in that order: each task
+/// fills one part over a run of blocks (not one per block, which cost an allocation
+/// for every block), then the parts are joined.
 fn gather<T: Default + Send>(order: &[usize], scan: impl Fn(usize, &mut T) + Sync, append: impl Fn(&mut T, T)) -> T {
     let parts: Vec<T> = order
         .par_iter()
-        .map(|&bi| {
-            let mut out = T::default();
+        .with_min_len(64)
+        .fold(T::default, |mut out, &bi| {
             scan(bi, &mut out);
             out
         })
         .collect();
-    let mut all = T::default();
+    let mut parts = parts.into_iter();
+    let mut all = parts.next().unwrap_or_default();
     for p in parts {
         append(&mut all, p);
     }
