@@ -41,21 +41,25 @@ def run_semlaps(data: dict, voxel_size: float) -> dict:
     from semlaps import _core
 
     vmap = _core.VoxelMap(voxel_size=voxel_size, truncation_voxels=4.0, max_depth=8.0)
-    times, fuse, surface = [], [], []
+    times, fuse, fuse_hinted, surface = [], [], [], []
     probs = np.random.default_rng(0).dirichlet(np.ones(21), size=(240, 320)).astype(np.float32)
-    for d_mm, c, pose in zip(data["depth"], data["color"], data["poses"], strict=True):
+    for i, (d_mm, c, pose) in enumerate(zip(data["depth"], data["color"], data["poses"], strict=True)):
         d = d_mm.astype(np.float32) / 1000.0
         before = vmap.revision
         t = time.perf_counter()
-        vmap.integrate(d, data["k"], pose, c)
+        up = vmap.integrate(d, data["k"], pose, c)
         times.append(time.perf_counter() - t)
         t = time.perf_counter()
         vmap.surface(since=before)
         surface.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        vmap.fuse(probs, d, data["k"], pose)
-        fuse.append(time.perf_counter() - t)
-    return {"integrate": times, "fuse": fuse, "surface": surface, "blocks": vmap.block_count}
+        # Fusion finding the blocks in view itself, and told them (the blocks integration
+        # changed, as the pipeline does), in alternating order.
+        for hinted in (True, False) if i % 2 == 0 else (False, True):
+            t = time.perf_counter()
+            vmap.fuse(probs, d, data["k"], pose, blocks=up["blocks"] if hinted else None)
+            (fuse_hinted if hinted else fuse).append(time.perf_counter() - t)
+    return {"integrate": times, "fuse": fuse, "fuse_hinted": fuse_hinted, "surface": surface,
+            "blocks": vmap.block_count}  # fmt: skip
 
 
 def run_open3d(data: dict, voxel_size: float) -> dict:
@@ -129,7 +133,8 @@ def main() -> None:
             s = results.get("semlaps")
             if s:
                 print(
-                    f"{vs:6.2f}  semlaps fuse 320x240x21: {median_ms(s['fuse']):.2f} ms, "
+                    f"{vs:6.2f}  semlaps fuse 320x240x21: {median_ms(s['fuse']):.2f} ms "
+                    f"({median_ms(s['fuse_hinted']):.2f} ms in the blocks integration changed), "
                     f"changed surface after a frame: {median_ms(s['surface']):.2f} ms"
                 )
 

@@ -132,6 +132,10 @@ def test_incremental_surface_only_returns_changed_blocks(walk):
     fused = vmap.fuse(one_hot(f1.labels), f1.depth, f1.intrinsics, f1.pose)
     after = vmap.surface(since=up["revision"])
     assert {tuple(v // 8) for v in after["voxels"]} <= {tuple(b) for b in fused["blocks"]}
+    # Told where to look (the blocks integration changed), fusion labels the same voxels.
+    hinted = vmap.fuse(one_hot(f1.labels), f1.depth, f1.intrinsics, f1.pose, blocks=up["blocks"])
+    assert {tuple(b) for b in hinted["blocks"]} <= blocks
+    assert abs(hinted["voxels"] - fused["voxels"]) <= fused["voxels"] // 100
 
 
 def test_save_and_load_round_trip_and_refuse_damaged_files(tmp_path, fused):
@@ -219,6 +223,8 @@ def test_bad_input_is_refused_and_changes_nothing(walk):
         vmap.fuse(nan, f.depth, f.intrinsics, f.pose)
     with pytest.raises(ValueError, match="tolerance"):
         vmap.fuse(probs, f.depth, f.intrinsics, f.pose, tolerance=0.0)
+    with pytest.raises(ValueError, match=r"shape \(B, 3\)"):
+        vmap.fuse(probs, f.depth, f.intrinsics, f.pose, blocks=np.zeros((4, 2), np.int32))
     with pytest.raises(ValueError, match="radius"):
         vmap.transfer_labels(np.zeros((3, 3), np.float32), radius=-1.0)
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):

@@ -91,6 +91,7 @@ class VoxelMap:
         intrinsics: NDArray[np.float64],
         pose: NDArray[np.float64],
         tolerance: float = 0.05,
+        blocks: NDArray[np.int32] | None = None,
     ) -> dict[str, Any]: ...
     def surface(
         self, min_weight: float = 1.0, since: int = 0, blocks: NDArray[np.int32] | None = None

@@ -131,7 +131,7 @@ class Mapper:
         self._frames += 1
         ms = dict.fromkeys(STAGES, 0.0)
         t = time.perf_counter()
-        self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
+        integrated = self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
         ms["integrate"] = _since(t)
         labels = None
         if key:
@@ -144,7 +144,9 @@ class Mapper:
                 labels = frame.labels
             ms["lpn"] = _since(t)
             t = time.perf_counter()
-            self.map.fuse(probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance)
+            self.map.fuse(
+                probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance, blocks=integrated["blocks"]
+            )
             ms["fusion"] = _since(t)
             if self.segments is not None:
                 t = time.perf_counter()

@@ -64,6 +64,19 @@ fn bench_map(c: &mut Criterion) {
             map.fuse(&img, d, &rec.k, p, 0.05).unwrap()
         })
     });
+    // On key-frames the pipeline passes the blocks that integrating the frame changed.
+    let mut scratch = map_with(&rec, 0.02);
+    let hints: Vec<_> =
+        rec.frames.iter().map(|(d, col, p)| scratch.integrate(d, Some(col), &rec.k, p).unwrap().blocks).collect();
+    drop(scratch);
+    c.bench_function("fuse 320x240x21 into a room map, in the blocks integration changed", |b| {
+        b.iter(|| {
+            i = (i + 1) % rec.frames.len();
+            let (d, _, p) = &rec.frames[i];
+            let img = ProbabilityImage { data: &probs, width: 320, height: 240, classes: 21 };
+            map.fuse_in(&img, d, &rec.k, p, 0.05, Some(&hints[i])).unwrap()
+        })
+    });
     c.bench_function("surface changed by one frame", |b| {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;

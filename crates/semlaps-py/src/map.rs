@@ -159,8 +159,11 @@ impl VoxelMap {
     /// resolution with the same field of view as `depth` (H, W) float32 metres, seen with
     /// `intrinsics` (of the depth image) from `pose`. Voxels near the surface whose depth is
     /// within `tolerance` metres of the measured depth multiply the probabilities in.
+    /// `blocks` (B, 3) int32, when given, are where to look: pass the `blocks` that
+    /// `integrate` returned for the same frame, which spares finding the blocks in view.
     /// Returns {"revision", "voxels": how many were fused, "blocks": (B, 3) int32}.
-    #[pyo3(signature = (probs, depth, intrinsics, pose, tolerance=0.05))]
+    #[pyo3(signature = (probs, depth, intrinsics, pose, tolerance=0.05, blocks=None))]
+    #[allow(clippy::too_many_arguments)]
     fn fuse<'py>(
         &mut self,
         py: Python<'py>,
@@ -169,7 +172,9 @@ impl VoxelMap {
         intrinsics: PyReadonlyArray2<'py, f64>,
         pose: PyReadonlyArray2<'py, f64>,
         tolerance: f32,
+        blocks: Option<PyReadonlyArray2<'py, i32>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let keys = blocks.as_ref().map(crate::block_keys).transpose()?;
         let p = probs.as_array();
         let d = depth.as_array();
         let (h, w) = (d.shape()[0], d.shape()[1]);
@@ -181,7 +186,7 @@ impl VoxelMap {
         let map = &mut self.map;
         let up = run(py, || {
             let img = ProbabilityImage { data: &data, width: pw, height: ph, classes: pc };
-            map.fuse(&img, &depth, &k, &pose, tolerance)
+            map.fuse_in(&img, &depth, &k, &pose, tolerance, keys.as_deref())
         })?;
         let out = PyDict::new(py);
         out.set_item("revision", up.revision)?;

@@ -86,6 +86,21 @@ impl VoxelMap {
         pose: &Pose,
         tolerance: f32,
     ) -> Result<FuseUpdate> {
+        self.fuse_in(probs, depth, k, pose, tolerance, None)
+    }
+
+    /// `fuse`, looking for the voxels only in `blocks` when given: the blocks that
+    /// integrating the same frame changed (its `Update::blocks`) hold every voxel the
+    /// frame can label, and passing them spares finding the blocks in view again.
+    pub fn fuse_in(
+        &mut self,
+        probs: &ProbabilityImage,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &Pose,
+        tolerance: f32,
+        blocks: Option<&[BlockKey]>,
+    ) -> Result<FuseUpdate> {
         k.validate()?;
         let c = self.config.num_classes;
         let (w, h) = (k.width, k.height);
@@ -117,11 +132,15 @@ impl VoxelMap {
         if !depth.iter().any(|&d| valid(d)) {
             return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
         }
-        let candidates: Vec<usize> = self
-            .touched_blocks(depth, k, pose, &valid, (w / FUSE_TOUCH_SAMPLES_ACROSS).max(1))
-            .iter()
-            .filter_map(|key| self.index.get(key).map(|&i| i as usize))
-            .collect();
+        let in_view;
+        let keys = match blocks {
+            Some(b) => b,
+            None => {
+                in_view = self.touched_blocks(depth, k, pose, &valid, (w / FUSE_TOUCH_SAMPLES_ACROSS).max(1));
+                &in_view
+            }
+        };
+        let candidates: Vec<usize> = keys.iter().filter_map(|key| self.index.get(key).map(|&i| i as usize)).collect();
         let mut selected = vec![false; self.blocks.len()];
         for &i in &candidates {
             selected[i] = true;
@@ -362,5 +381,40 @@ mod tests {
         let err = map.fuse(&img, &vec![0.0; 40 * 30], &k, &pose, 0.05).unwrap_err().to_string();
         assert!(err.contains("no valid pixel"), "{err}");
         assert_eq!(map.revision(), rev + 1, "only the valid call counted");
+    }
+
+    #[test]
+    fn fusing_in_the_blocks_integration_changed_labels_what_fusion_finds_itself() {
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        let scene = Scene::generate(7, &SceneConfig::default());
+        let k = Intrinsics::scannet_like(160, 120);
+        let poses = trajectory::walk(&scene, 40, &Default::default());
+        let (mut searched, mut hinted) =
+            (VoxelMap::new(MapConfig::default()).unwrap(), VoxelMap::new(MapConfig::default()).unwrap());
+        for (f, pose) in poses.iter().enumerate().step_by(10) {
+            let r = render::render(&scene, &k, pose);
+            let probs: Vec<f32> = (0..160 * 120 * 21).map(|i| ((i * 7 + f) % 19) as f32 + 0.5).collect();
+            let img = ProbabilityImage { data: &probs, width: 160, height: 120, classes: 21 };
+            searched.integrate(&r.depth, Some(&r.color), &k, pose).unwrap();
+            let a = searched.fuse(&img, &r.depth, &k, pose, 0.05).unwrap();
+            let up = hinted.integrate(&r.depth, Some(&r.color), &k, pose).unwrap();
+            let b = hinted.fuse_in(&img, &r.depth, &k, pose, 0.05, Some(&up.blocks)).unwrap();
+            assert!(a.voxels > 1000 && b.voxels >= a.voxels && b.voxels <= a.voxels + a.voxels / 100);
+        }
+        let (sa, sb) = (searched.surface(0.0, 0), hinted.surface(0.0, 0));
+        assert_eq!(sa.voxels, sb.voxels);
+        // The blocks in view were found by sampling the depth image: a few voxels at their
+        // edges get labels only with the hint. Every other voxel is labelled the same.
+        let mut more = 0;
+        for i in 0..sa.voxels.len() {
+            let (p, q) = (&sa.probs[i * 21..(i + 1) * 21], &sb.probs[i * 21..(i + 1) * 21]);
+            assert!(sb.observations[i] >= sa.observations[i]);
+            if sb.observations[i] > sa.observations[i] {
+                more += 1;
+            } else {
+                assert_eq!(p, q);
+            }
+        }
+        assert!(more * 100 < sa.voxels.len(), "{more} of {} surface voxels", sa.voxels.len());
     }
 }
