@@ -245,3 +245,15 @@ def test_strided_arrays_integrate_like_contiguous_ones(walk):
     sa, sb = a.surface(), b.surface()
     np.testing.assert_array_equal(sa["voxels"], sb["voxels"])
     np.testing.assert_array_equal(sa["sdf"], sb["sdf"])
+
+
+def test_class_planes_become_pixels_as_numpy_would_make_them():
+    scores = np.random.default_rng(1).random((21, 30, 40), dtype=np.float32)
+    scores[3, 0, 0] = scores[5, 0, 0] = 2.0  # a tie: the first class wins, as with argmax
+    for planes in (scores, np.asfortranarray(scores)):  # contiguous or not
+        probs, labels = _core.class_planes_to_pixels(planes)
+        assert probs.shape == (30, 40, 21) and probs.flags.c_contiguous
+        assert np.array_equal(probs, scores.transpose(1, 2, 0))
+        assert labels.dtype == np.uint8 and np.array_equal(labels, scores.argmax(axis=0))
+    with pytest.raises(TypeError):
+        _core.class_planes_to_pixels(scores.astype(np.float64))

@@ -5,7 +5,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use numpy::ndarray::{Array1, Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -87,6 +87,25 @@ fn nearest_points<'py>(
     let distance = nn.iter().map(|&(_, d)| d).collect();
     Ok((Array1::from_vec(index).into_pyarray(py), Array1::from_vec(distance).into_pyarray(py)))
 }
+
+/// A segmentation net's class scores (C, H, W) float32 as fusion takes them: (H, W, C)
+/// float32, and the most likely class of each pixel (H, W) uint8 (the first of equal
+/// scores), in one native pass.
+#[pyfunction]
+fn class_planes_to_pixels<'py>(py: Python<'py>, planes: PyReadonlyArray3<'py, f32>) -> PyResult<PlanesToPixels<'py>> {
+    let a = planes.as_array();
+    let (c, h, w) = (a.shape()[0], a.shape()[1], a.shape()[2]);
+    let data: std::borrow::Cow<[f32]> = match a.as_slice() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(a.iter().copied().collect()),
+    };
+    let (probs, labels) = run(py, || semlaps_core::map::class_planes_to_pixels(&data, c))?;
+    let probs = Array3::from_shape_vec((h, w, c), probs).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    let labels = Array2::from_shape_vec((h, w), labels).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok((probs.into_pyarray(py), labels.into_pyarray(py)))
+}
+
+type PlanesToPixels<'py> = (Bound<'py, PyArray3<f32>>, Bound<'py, PyArray2<u8>>);
 
 /// A procedural furnished room with exact ground truth, fully determined by its seed.
 #[pyclass(frozen, module = "semlaps._core")]
@@ -292,6 +311,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::segconv_kernel_inputs, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
+    m.add_function(wrap_pyfunction!(class_planes_to_pixels, m)?)?;
     m.add_class::<mcap::McapRgbd>()?;
     m.add_class::<sens::SensFile>()?;
     Ok(())

@@ -22,6 +22,7 @@ import numpy as np
 import onnxruntime as ort
 from PIL import Image
 
+from .. import _core
 from ..datasets.base import Frame
 from ..geometry import check_intrinsics, check_pose, scale_intrinsics
 
@@ -201,17 +202,16 @@ class LPNRuntime:
         start = time.perf_counter()
         outputs = self.session.run(None, feed)
         ms = 1000.0 * (time.perf_counter() - start)
-        probs = outputs[0][0].transpose(1, 2, 0)
+        probs, labels = _core.class_planes_to_pixels(outputs[0][0])
         used = 1 + min(len(self.buffer), self.views - 1)
         newest = self.buffer[-1].index if self.buffer else None
         if self.views > 1 and (newest is None or index - newest >= self.key_every):
             self.buffer.append(_KeyFrame(index, d[0], pose.astype(np.float32), [o[0] for o in outputs[1:]]))
         self._last = (index, pose)
-        labels = probs.argmax(axis=2).astype(np.uint8)
         h, w = np.asarray(depth).shape
         if labels.shape != (h, w):
             labels = np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
-        return Prediction(np.ascontiguousarray(probs), labels, used, ms)
+        return Prediction(probs, labels, used, ms)
 
     def __call__(self, frame: Frame) -> Prediction:
         return self.step(frame.color, frame.depth, frame.intrinsics, frame.pose, frame.index)

@@ -35,6 +35,40 @@ pub struct ProbabilityImage<'a> {
     pub classes: usize,
 }
 
+/// A network's class scores as planes (`classes` planes of `pixels` values, as a
+/// segmentation net outputs them) turned into what fusion reads, `classes` values per
+/// pixel, together with each pixel's most likely class (the first of equal scores).
+/// One pass over the scores, in parallel: numpy's transposing copy and argmax along
+/// the strided axis took 9 ms for a 21x240x320 image.
+pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32>, Vec<u8>)> {
+    if !(1..=256).contains(&classes) || planes.len() % classes != 0 {
+        return Err(Error::invalid(format!("{} scores do not split into {classes} class planes", planes.len())));
+    }
+    let pixels = planes.len() / classes;
+    let mut interleaved = vec![0f32; planes.len()];
+    let mut labels = vec![0u8; pixels];
+    // Runs of pixels small enough that a run's interleaved scores stay in cache.
+    const RUN: usize = 1024;
+    interleaved.par_chunks_mut(RUN * classes).zip(labels.par_chunks_mut(RUN)).enumerate().for_each(
+        |(r, (out, lab))| {
+            let start = r * RUN;
+            let n = lab.len();
+            let mut best = [f32::NEG_INFINITY; RUN];
+            for c in 0..classes {
+                let plane = &planes[c * pixels + start..c * pixels + start + n];
+                for (j, &v) in plane.iter().enumerate() {
+                    out[j * classes + c] = v;
+                    if v > best[j] {
+                        best[j] = v;
+                        lab[j] = c as u8;
+                    }
+                }
+            }
+        },
+    );
+    Ok((interleaved, labels))
+}
+
 /// A hint that `value` is read soon (nothing where the target has no such instruction).
 #[inline(always)]
 fn prefetch<T>(value: &T) {
@@ -381,6 +415,22 @@ mod tests {
         let err = map.fuse(&img, &vec![0.0; 40 * 30], &k, &pose, 0.05).unwrap_err().to_string();
         assert!(err.contains("no valid pixel"), "{err}");
         assert_eq!(map.revision(), rev + 1, "only the valid call counted");
+    }
+
+    #[test]
+    fn class_planes_become_pixels_with_their_most_likely_class() {
+        // 3 classes over 2500 pixels (more than one run), with ties and a NaN-free max.
+        let (classes, pixels) = (3, 2500);
+        let planes: Vec<f32> = (0..classes * pixels).map(|i| ((i * 7919) % 13) as f32).collect();
+        let (probs, labels) = class_planes_to_pixels(&planes, classes).unwrap();
+        for p in 0..pixels {
+            let scores: Vec<f32> = (0..classes).map(|c| planes[c * pixels + p]).collect();
+            assert_eq!(&probs[p * classes..(p + 1) * classes], &scores[..]);
+            let max = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            assert_eq!(labels[p] as usize, scores.iter().position(|&s| s == max).unwrap(), "pixel {p}");
+        }
+        assert!(class_planes_to_pixels(&planes[..10], classes).is_err());
+        assert!(class_planes_to_pixels(&planes, 0).is_err());
     }
 
     #[test]

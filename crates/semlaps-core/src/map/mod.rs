@@ -22,7 +22,7 @@ mod transfer;
 
 use rustc_hash::FxHashMap;
 
-pub use fusion::{FuseUpdate, ProbabilityImage};
+pub use fusion::{class_planes_to_pixels, FuseUpdate, ProbabilityImage};
 pub use integrate::Update;
 pub use surface::{Surface, SurfaceGeometry};
 pub use transfer::Transfer;
