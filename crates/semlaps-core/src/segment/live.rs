@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 
 use super::incremental::IncrementalQpos;
-use super::table::{nearest_segments, SegmentTable};
+use super::table::{nearest_segments_bounded, SegmentTable};
 use crate::map::VoxelMap;
 use crate::{Error, Result};
 
@@ -24,6 +24,9 @@ pub struct TableCache {
     /// Per segment id: its generation and means.
     rows: Vec<Option<(u64, MapMeans)>>,
     reused: usize,
+    /// Per segment id: its nearest segments (ids) in the last table, which bound the
+    /// search for its nearest segments in the next.
+    nearest: Vec<Option<Vec<u32>>>,
 }
 
 impl TableCache {
@@ -104,7 +107,28 @@ impl IncrementalQpos {
             }
             cache.rows[id as usize] = Some((self.generation(id), (colour, probs)));
         }
-        t.knn = nearest_segments(&t.centroids, k);
+        // Where all of a segment's last nearest segments still exist, the farthest of them
+        // bounds where its k nearest are now.
+        let mut row_of = vec![u32::MAX; cache.nearest.len().max(cache.rows.len())];
+        for (r, &id) in ids.iter().enumerate() {
+            if let Some(slot) = row_of.get_mut(id as usize) {
+                *slot = r as u32;
+            }
+        }
+        let bound = |r: usize| {
+            let last = cache.nearest.get(ids[r] as usize)?.as_ref().filter(|last| last.len() == k)?;
+            let c = &t.centroids[r];
+            last.iter().try_fold(0f64, |far, &id| {
+                let q = &t.centroids[*row_of.get(id as usize).filter(|&&q| q != u32::MAX)? as usize];
+                Some(far.max((0..3).map(|a| (c[a] - q[a]).powi(2)).sum::<f64>()))
+            })
+        };
+        t.knn = nearest_segments_bounded(&t.centroids, k, bound);
+        cache.nearest.clear();
+        cache.nearest.resize(cache.rows.len(), None);
+        for (r, &id) in ids.iter().enumerate() {
+            cache.nearest[id as usize] = Some(t.knn[r * k..(r + 1) * k].iter().map(|&j| ids[j as usize]).collect());
+        }
         Ok((ids, t))
     }
 }

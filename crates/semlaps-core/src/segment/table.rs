@@ -94,19 +94,56 @@ pub fn build(
 }
 
 /// The `k` nearest centroids of each centroid (itself first), flattened: (S, k).
+/// Equal distances are ordered by index, so a row depends only on the points.
 pub fn nearest_segments(centroids: &[[f64; 3]], k: usize) -> Vec<u32> {
+    nearest_segments_bounded(centroids, k, |_| None)
+}
+
+/// `nearest_segments`, given for some rows `l` a squared distance `bound(l)` within
+/// which at least `k` centroids lie (itself included), e.g. the farthest of the row's
+/// members in an earlier table when all of them are still there: a search within a
+/// known radius is cheaper than a k-nearest search.
+pub(crate) fn nearest_segments_bounded(
+    centroids: &[[f64; 3]],
+    k: usize,
+    bound: impl Fn(usize) -> Option<f64> + Sync,
+) -> Vec<u32> {
     let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(centroids);
-    let kk = std::num::NonZero::new(k).expect("k > 0");
+    let kk = std::num::NonZero::new((k + 1).min(centroids.len())).expect("k > 0");
+    // A little slack, so that rounding in a bound computed elsewhere loses no point.
+    let widen = |d2: f64| d2 * (1.0 + 1e-9) + 1e-18;
     centroids
         .par_iter()
         .enumerate()
         .flat_map_iter(|(l, c)| {
+            if k == 1 {
+                return vec![l as u32];
+            }
+            let within = |radius: f64| {
+                let mut found: Vec<(f64, u32)> = tree
+                    .within_unsorted::<SquaredEuclidean>(c, widen(radius))
+                    .iter()
+                    .map(|nn| (nn.distance, nn.item as u32))
+                    .filter(|&(_, j)| j != l as u32)
+                    .collect();
+                found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                found
+            };
+            let mut others = bound(l).map(within).filter(|o| o.len() + 1 >= k);
+            if others.is_none() {
+                // One more than needed: the extra one shows whether a tie straddles the last
+                // place, and only then (or when coincident points crowded the segment itself
+                // out) does every point up to that distance have to be looked at.
+                let found = tree.nearest_n::<SquaredEuclidean>(c, kk);
+                let mut near: Vec<(f64, u32)> =
+                    found.iter().map(|nn| (nn.distance, nn.item as u32)).filter(|&(_, j)| j != l as u32).collect();
+                near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let settled = near.len() < found.len() && (near.len() < k || near[k - 1].0 > near[k - 2].0);
+                others = Some(if settled { near } else { within(near.last().map_or(0.0, |o| o.0)) });
+            }
             let mut row = Vec::with_capacity(k);
             row.push(l as u32);
-            let others = tree.nearest_n::<SquaredEuclidean>(c, kk);
-            row.extend(others.iter().map(|nn| nn.item as u32).filter(|&j| j != l as u32).take(k - 1));
-            // Coincident centroids may crowd the segment itself out of the k results.
-            row.resize(k, l as u32);
+            row.extend(others.expect("a search").iter().map(|o| o.1).take(k - 1));
             row
         })
         .collect()
@@ -135,5 +172,26 @@ mod tests {
         assert_eq!(t.adjacency, vec![(0, 1)]);
         assert!(build(&g, &[0, 0, 1, 1], &colours, &probs, 2, 3).unwrap_err().to_string().contains("2 segments"));
         assert!(build(&g, &[0, 0, 2, 2], &colours, &probs, 2, 1).is_err(), "gap in ids");
+    }
+
+    #[test]
+    fn nearest_rows_are_the_brute_force_order_with_ties_by_index() {
+        // A grid with coincident points: most distances are tied.
+        let mut c: Vec<[f64; 3]> = (0..72).map(|i| [(i % 6) as f64, ((i / 6) % 6) as f64, (i / 36) as f64]).collect();
+        c.extend([[2.0, 2.0, 0.0]; 5]);
+        for k in [1, 2, 5, 12, 40, c.len()] {
+            let rows = nearest_segments(&c, k);
+            // Bounds that are exact, loose, or too small (then ignored) give the same rows.
+            let loose = nearest_segments_bounded(&c, k, |l| Some(if l % 3 == 0 { 1e9 } else { 0.0 }));
+            assert_eq!(rows, loose, "k = {k}");
+            for (l, p) in c.iter().enumerate() {
+                let d = |q: &[f64; 3]| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>();
+                let mut others: Vec<(f64, u32)> =
+                    c.iter().enumerate().filter(|&(j, _)| j != l).map(|(j, q)| (d(q), j as u32)).collect();
+                others.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let expected: Vec<u32> = std::iter::once(l as u32).chain(others.iter().map(|o| o.1)).take(k).collect();
+                assert_eq!(&rows[l * k..(l + 1) * k], &expected[..], "k = {k}, point {l}");
+            }
+        }
     }
 }
