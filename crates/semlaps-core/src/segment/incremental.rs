@@ -278,13 +278,27 @@ static INNER_OFFSETS: [isize; 26] = {
 #[inline]
 fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
     out.clear();
-    // Most elements (the interior of a segment) have no other segment around: one
-    // branch-free pass finds out.
-    if !ids.iter().fold(false, |any, &id| any | ((id != NONE) & (id != exclude))) {
+    // Bit masks built in branch-free passes: which neighbours belong to another segment
+    // (none, for the interior of a segment), and which of those differ from the first
+    // (none, for most boundary elements: they border one segment).
+    let mut others = 0u32;
+    for (k, &id) in ids.iter().enumerate() {
+        others |= u32::from((id != NONE) & (id != exclude)) << k;
+    }
+    if others == 0 {
         return;
     }
-    for &id in ids {
-        if id != NONE && id != exclude && !out.contains(&id) {
+    let first = ids[others.trailing_zeros() as usize];
+    let mut differ = 0u32;
+    for (k, &id) in ids.iter().enumerate() {
+        differ |= u32::from(id != first) << k;
+    }
+    out.push(first);
+    let mut rest = others & differ;
+    while rest != 0 {
+        let id = ids[rest.trailing_zeros() as usize];
+        rest &= rest - 1;
+        if !out.contains(&id) {
             out.push(id);
         }
     }
@@ -391,6 +405,24 @@ impl IncrementalQpos {
             INNER_OFFSETS.map(|d| blk.segment[(l as isize + d) as usize])
         } else {
             NEIGHBOURS[l].map(|n| self.blocks[blk.window[(n >> 16) as usize] as usize].segment[(n & 0xffff) as usize])
+        }
+    }
+
+    /// The segment arrays of the 27 blocks around block `b` (its window), for many
+    /// lookups in one block.
+    fn window_segments(&self, b: u32) -> [&[u32; BLOCK_VOXELS]; 27] {
+        let blk = &self.blocks[b as usize];
+        std::array::from_fn(|w| &self.blocks[blk.window[w] as usize].segment)
+    }
+
+    /// `neighbour_ids` through a block's `window_segments`.
+    #[inline]
+    fn neighbour_ids_in(window: &[&[u32; BLOCK_VOXELS]; 27], local: u16) -> [u32; 26] {
+        let l = local as usize;
+        if INSIDE_BLOCK[l] {
+            INNER_OFFSETS.map(|d| window[13][(l as isize + d) as usize])
+        } else {
+            NEIGHBOURS[l].map(|n| window[(n >> 16) as usize][(n & 0xffff) as usize])
         }
     }
 
@@ -534,26 +566,26 @@ impl IncrementalQpos {
             .map(|(key, list)| {
                 let Some(&b) = self.block_index.get(key) else { return (Vec::new(), list.clone()) };
                 let blk = &self.blocks[b as usize];
-                let mut wanted = [NONE; BLOCK_VOXELS];
+                let mut listed = [0u64; BLOCK_VOXELS / 64];
+                let (mut changed, mut new) = (Vec::new(), Vec::new());
                 for &(local, i) in list {
-                    wanted[local as usize] = i;
-                }
-                let mut changed: Vec<(u16, u32)> = Vec::new();
-                for e in &blk.items {
-                    let i = wanted[e.local as usize];
-                    if i != NONE {
-                        // Every integration nudges the normals of all voxels in view; below
-                        // the tolerance the element (and so its segment) is left as it was.
-                        let (c, n) = (&centers[i as usize], &normals[i as usize]);
-                        let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
-                        if *c == e.pos && cos >= NORMAL_TOLERANCE_COS {
-                            continue;
-                        }
+                    listed[local as usize / 64] |= 1 << (local % 64);
+                    let Some(e) = blk.get(local) else {
+                        new.push((local, i));
+                        continue;
+                    };
+                    // Every integration nudges the normals of all voxels in view; below the
+                    // tolerance the element (and so its segment) is left as it was.
+                    let (c, n) = (&centers[i as usize], &normals[i as usize]);
+                    let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
+                    if *c != e.pos || cos < NORMAL_TOLERANCE_COS {
+                        changed.push((local, i));
                     }
-                    changed.push((e.local, i));
                 }
+                // Elements no longer listed left the surface.
+                let gone = blk.items.iter().filter(|e| listed[e.local as usize / 64] & (1 << (e.local % 64)) == 0);
+                changed.extend(gone.map(|e| (e.local, NONE)));
                 changed.sort_unstable();
-                let new = list.iter().filter(|(local, _)| blk.get(*local).is_none()).copied().collect();
                 (changed, new)
             })
             .collect();
@@ -753,9 +785,10 @@ impl IncrementalQpos {
                 .flat_map_iter(|&b| {
                     let mut out = Vec::new();
                     let mut bordering = Vec::new();
+                    let window = self.window_segments(b);
                     for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
                         let id = e.segment;
-                        self.neighbour_segments(b, e.local, id, &mut bordering);
+                        distinct_segments(&Self::neighbour_ids_in(&window, e.local), id, &mut bordering);
                         if bordering.is_empty() {
                             continue; // interior element
                         }
@@ -978,6 +1011,27 @@ mod storage_tests {
             }
             truth.retain(|v, _| now.contains_key(v));
             check(&q, &truth);
+        }
+    }
+
+    #[test]
+    fn distinct_segments_are_the_other_ids_ascending_once() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let mut out = Vec::new();
+        for case in 0..2000 {
+            // Few distinct values, so that repeats, NONE and the excluded id all occur.
+            let pick = |rng: &mut rand_pcg::Pcg64| [NONE, 5, 5, 5, 7, 9, 2][rng.random_range(0..7)];
+            let ids: [u32; 26] = std::array::from_fn(|_| pick(&mut rng));
+            let exclude = [5, 7, NONE][case % 3];
+            distinct_segments(&ids, exclude, &mut out);
+            let want: Vec<u32> = ids
+                .iter()
+                .copied()
+                .filter(|&id| id != NONE && id != exclude)
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            assert_eq!(out, want, "{ids:?} without {exclude}");
         }
     }
 
