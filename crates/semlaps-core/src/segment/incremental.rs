@@ -444,10 +444,15 @@ impl IncrementalQpos {
         }
         let mut pairs = Vec::with_capacity(voxels.len() * 8);
         for (k, &(b, l, _)) in voxels.iter().enumerate() {
-            for id in self.neighbour_ids(b, l) {
-                if id != NONE && id & MARK != 0 && (id & !MARK) > k as u32 {
-                    pairs.push((k as u32, id & !MARK));
-                }
+            let ids = self.neighbour_ids(b, l);
+            // Which neighbours are marked voxels later in the list: a branch-free pass.
+            let mut later = 0u32;
+            for (n, &id) in ids.iter().enumerate() {
+                later |= u32::from((id != NONE) & (id & MARK != 0) & ((id & !MARK) > k as u32)) << n;
+            }
+            while later != 0 {
+                pairs.push((k as u32, ids[later.trailing_zeros() as usize] & !MARK));
+                later &= later - 1;
             }
         }
         for &(b, l, _) in voxels {
