@@ -15,6 +15,7 @@ __all__ = [
     "VoxelMap",
     "__version__",
     "apply_depth_noise",
+    "class_planes_to_pixels",
     "felzenszwalb_mesh",
     "felzenszwalb_voxels",
     "supervoxel_mesh",
