@@ -207,8 +207,8 @@ class Mapper:
 
 
 class Refined:
-    """SegConvNet's labels of the map's segments, and the surface voxels they cover
-    (read when first asked for, see `MapSegments`)."""
+    """SegConvNet's labels of the map's segments; the surface voxels they cover are
+    `segments`' (read when first asked for, see `MapSegments`)."""
 
     def __init__(self, segment_labels: np.ndarray, segments: MapSegments):
         self.segment_labels = segment_labels  # (S,) uint8 class per segment
@@ -220,23 +220,14 @@ class Refined:
         return self.segments.ids
 
     @property
-    def voxels(self) -> np.ndarray:
-        """(N, 3) int64 voxel coordinates."""
-        return self.segments.voxels
-
-    @property
     def centers(self) -> np.ndarray:
-        """(N, 3) float32 voxel centres."""
+        """(N, 3) float32 centres of the segmented voxels."""
         return self.segments.centers
 
     @property
-    def voxel_segment(self) -> np.ndarray:
-        """(N,) index into ids."""
-        return self.segments.voxel_segment
-
-    @property
     def voxel_labels(self) -> np.ndarray:
-        return self.segment_labels[self.voxel_segment]
+        """(N,) each segmented voxel's class, its segment's."""
+        return self.segment_labels[self.segments.voxel_segment]
 
     def labels_at(self, points: np.ndarray, radius: float, fallback: np.ndarray | None = None) -> np.ndarray:
         """The label of the nearest refined voxel within `radius` of each point

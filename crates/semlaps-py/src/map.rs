@@ -160,7 +160,8 @@ impl VoxelMap {
     /// `intrinsics` (of the depth image) from `pose`. Voxels near the surface whose depth is
     /// within `tolerance` metres of the measured depth multiply the probabilities in.
     /// `blocks` (B, 3) int32, when given, are where to look: pass the `blocks` that
-    /// `integrate` returned for the same frame, which spares finding the blocks in view.
+    /// `integrate` returned for the same frame, which spares finding the blocks in view
+    /// (keys of blocks the map does not hold are skipped).
     /// Returns {"revision", "voxels": how many were fused, "blocks": (B, 3) int32}.
     #[pyo3(signature = (probs, depth, intrinsics, pose, tolerance=0.05, blocks=None))]
     #[allow(clippy::too_many_arguments)]

@@ -125,7 +125,8 @@ impl VoxelMap {
 
     /// `fuse`, looking for the voxels only in `blocks` when given: the blocks that
     /// integrating the same frame changed (its `Update::blocks`) hold every voxel the
-    /// frame can label, and passing them spares finding the blocks in view again.
+    /// frame can label, and passing them spares finding the blocks in view again. Keys
+    /// of blocks the map does not hold are skipped.
     pub fn fuse_in(
         &mut self,
         probs: &ProbabilityImage,
