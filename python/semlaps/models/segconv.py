@@ -133,7 +133,10 @@ class SegConv(nn.Module):
 
     def combine(self, kernel_in: torch.Tensor, neighbour_values: torch.Tensor) -> torch.Tensor:
         """SF_out(x) from x's kernel inputs (R, K, ·) and its neighbours' values (R, K, C)."""
-        weights = self.weight_net(kernel_in)  # (R, K, M)
+        # W on the flat (R*K, ·) rows: in ONNX a 2-D linear layer is one Gemm with its bias,
+        # a 3-D one a MatMul plus a broadcast Add, which took longer than the product.
+        r, k = kernel_in.shape[:2]
+        weights = self.weight_net(kernel_in.reshape(r * k, -1)).reshape(r, k, -1)  # (R, K, M)
         mixed = torch.matmul(weights.transpose(1, 2), neighbour_values).flatten(1)  # (R, M*C)
         return torch.relu(self.norm(self.out(mixed)))
 
@@ -199,7 +202,8 @@ class SegConvNet(nn.Module):
         x = self._inputs(features[rows[0]])
         values, out = self.layers[0].values(x), []
         for i, layer in enumerate(self.layers):
-            v = caches[i].index_copy(0, rows[i], values)
+            v = caches[i].clone()
+            v[rows[i]] = values  # ScatterND in ONNX (index_copy is ScatterElements with an index per value)
             out.append(v)
             r = rows[i + 1]
             where = torch.searchsorted(last, r) if at is None else at[i]
