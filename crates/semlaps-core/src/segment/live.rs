@@ -4,9 +4,10 @@
 //! no element graph, which makes it cheap enough for every key-frame.
 
 use rayon::prelude::*;
+use rustc_hash::FxHashSet;
 
 use super::incremental::IncrementalQpos;
-use super::table::{nearest_segments_bounded, SegmentTable};
+use super::table::{NearestSearch, SegmentTable};
 use crate::map::VoxelMap;
 use crate::{Error, Result};
 
@@ -24,15 +25,61 @@ pub struct TableCache {
     /// Per segment id: its generation and means.
     rows: Vec<Option<(u64, MapMeans)>>,
     reused: usize,
-    /// Per segment id: its nearest segments (ids) in the last table, which bound the
-    /// search for its nearest segments in the next.
-    nearest: Vec<Option<Vec<u32>>>,
+    /// Per segment id: its centroid and nearest segments (ids) in the last table.
+    nearest: Vec<Option<LastNearest>>,
+    /// Median distance to the farthest of a row's nearest segments in the last table.
+    reach: f64,
+    nearest_reused: usize,
+}
+
+#[derive(Clone, Debug)]
+struct LastNearest {
+    centroid: [f64; 3],
+    ids: Vec<u32>,
 }
 
 impl TableCache {
-    /// Rows the last table took from the cache.
+    /// Rows of means the last table took from the cache.
     pub fn reused(&self) -> usize {
         self.reused
+    }
+
+    /// Rows of nearest segments the last table took from the cache.
+    pub fn nearest_reused(&self) -> usize {
+        self.nearest_reused
+    }
+}
+
+/// The cells (cubes of side `side`) that hold a centroid which appeared, moved or went
+/// away since the last table.
+struct ChangedCells {
+    side: f64,
+    cells: FxHashSet<[i64; 3]>,
+}
+
+impl ChangedCells {
+    fn cell(&self, p: [f64; 3]) -> [i64; 3] {
+        p.map(|x| (x / self.side).floor() as i64)
+    }
+
+    fn mark(&mut self, p: &[f64; 3]) {
+        let cell = self.cell(*p);
+        self.cells.insert(cell);
+    }
+
+    /// Whether a changed cell meets the ball of squared radius `r2` around `c`.
+    fn near(&self, c: &[f64; 3], r2: f64) -> bool {
+        if self.cells.is_empty() {
+            return false;
+        }
+        let r = r2.sqrt() * (1.0 + 1e-9) + 1e-12;
+        let (lo, hi) = (self.cell(c.map(|x| x - r)), self.cell(c.map(|x| x + r)));
+        let inside = |q: &[i64; 3]| (0..3).all(|a| lo[a] <= q[a] && q[a] <= hi[a]);
+        let boxed: i64 = (0..3).map(|a| hi[a] - lo[a] + 1).product();
+        if boxed as usize > self.cells.len() {
+            return self.cells.iter().any(inside);
+        }
+        (lo[0]..=hi[0]).any(|x| (lo[1]..=hi[1]).any(|y| (lo[2]..=hi[2]).any(|z| self.cells.contains(&[x, y, z]))))
     }
 }
 
@@ -107,30 +154,71 @@ impl IncrementalQpos {
             }
             cache.rows[id as usize] = Some((self.generation(id), (colour, probs)));
         }
-        // Where all of a segment's last nearest segments still exist, the farthest of them
-        // bounds where its k nearest are now.
-        let mut row_of = vec![u32::MAX; cache.nearest.len().max(cache.rows.len())];
-        for (r, &id) in ids.iter().enumerate() {
-            if let Some(slot) = row_of.get_mut(id as usize) {
-                *slot = r as u32;
-            }
-        }
-        let bound = |r: usize| {
-            let last = cache.nearest.get(ids[r] as usize)?.as_ref().filter(|last| last.len() == k)?;
-            let c = &t.centroids[r];
-            last.iter().try_fold(0f64, |far, &id| {
-                let q = &t.centroids[*row_of.get(id as usize).filter(|&&q| q != u32::MAX)? as usize];
-                Some(far.max((0..3).map(|a| (c[a] - q[a]).powi(2)).sum::<f64>()))
-            })
-        };
-        t.knn = nearest_segments_bounded(&t.centroids, k, bound);
-        cache.nearest.clear();
-        cache.nearest.resize(cache.rows.len(), None);
-        for (r, &id) in ids.iter().enumerate() {
-            cache.nearest[id as usize] = Some(t.knn[r * k..(r + 1) * k].iter().map(|&j| ids[j as usize]).collect());
-        }
+        t.knn = nearest_rows(&ids, &t.centroids, k, cache);
         Ok((ids, t))
     }
+}
+
+/// The k nearest segments of every row (as `table::nearest_segments`). A row is the
+/// same as in the last table when its segment's centroid is, all its members still
+/// exist, and no centroid appeared, moved or went away within the distance of its
+/// farthest member: nothing inside that ball changed and nothing outside came nearer,
+/// and surviving rows keep their order, so even ties fall the same way. Otherwise the
+/// farthest of the last members, where they all exist, bounds the search.
+fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut TableCache) -> Vec<u32> {
+    let last = |id: u32| cache.nearest.get(id as usize).and_then(|e| e.as_ref()).filter(|e| e.ids.len() == k);
+    let mut row_of = vec![u32::MAX; cache.nearest.len()];
+    let side = if cache.reach > 0.0 { cache.reach.max(1e-6) } else { 1.0 };
+    let mut changed = ChangedCells { side, cells: Default::default() };
+    for (r, (&id, c)) in ids.iter().zip(centroids).enumerate() {
+        if let Some(slot) = row_of.get_mut(id as usize) {
+            *slot = r as u32;
+        }
+        match cache.nearest.get(id as usize).and_then(|e| e.as_ref()) {
+            Some(e) if e.centroid == *c => {}
+            Some(e) => {
+                changed.mark(&e.centroid);
+                changed.mark(c);
+            }
+            None => changed.mark(c),
+        }
+    }
+    for (id, e) in cache.nearest.iter().enumerate() {
+        if let (Some(e), u32::MAX) = (e, row_of[id]) {
+            changed.mark(&e.centroid);
+        }
+    }
+    let dist2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>();
+    let search = NearestSearch::new(centroids, k);
+    let rows: Vec<(Vec<u32>, bool)> = ids
+        .par_iter()
+        .zip(centroids)
+        .enumerate()
+        .map(|(r, (&id, c))| {
+            let Some(e) = last(id) else { return (search.row(r, None), false) };
+            let members: Option<Vec<u32>> =
+                e.ids.iter().map(|&m| row_of.get(m as usize).copied().filter(|&q| q != u32::MAX)).collect();
+            let Some(members) = members else { return (search.row(r, None), false) };
+            let far = members.iter().fold(0f64, |far, &q| far.max(dist2(c, &centroids[q as usize])));
+            if e.centroid == *c && !changed.near(c, far) {
+                return (members, true);
+            }
+            (search.row(r, Some(far)), false)
+        })
+        .collect();
+    cache.nearest_reused = rows.iter().filter(|r| r.1).count();
+    let mut reach: Vec<f64> =
+        rows.iter().zip(centroids).map(|((row, _), c)| dist2(c, &centroids[row[k - 1] as usize])).collect();
+    let mid = reach.len() / 2;
+    cache.reach = if reach.is_empty() { 0.0 } else { reach.select_nth_unstable_by(mid, f64::total_cmp).1.sqrt() };
+    let max_id = ids.last().map_or(0, |&id| id as usize + 1);
+    cache.nearest.clear();
+    cache.nearest.resize(max_id.max(cache.rows.len()), None);
+    for ((row, _), (&id, c)) in rows.iter().zip(ids.iter().zip(centroids)) {
+        let ids = row.iter().map(|&j| ids[j as usize]).collect();
+        cache.nearest[id as usize] = Some(LastNearest { centroid: *c, ids });
+    }
+    rows.into_iter().flat_map(|r| r.0).collect()
 }
 
 #[cfg(test)]
@@ -190,7 +278,7 @@ mod tests {
         let mut cache = TableCache::default();
         let depth: Vec<f32> = (0..80 * 60).map(|i| 1.0 + 0.002 * (i % 80) as f32).collect();
         let colour: Vec<u8> = (0..80 * 60 * 3).map(|i| (i % 251) as u8).collect();
-        let mut reused = 0;
+        let (mut reused, mut nearest_reused) = (0, 0);
         for step in 0..12 {
             let pose = Isometry3::translation(0.1 * step as f64, 0.0, 0.0);
             let before = map.revision();
@@ -208,8 +296,10 @@ mod tests {
             assert_eq!((&fresh.colors, &fresh.probs, &fresh.counts), (&cached.colors, &cached.probs, &cached.counts));
             assert_eq!(fresh.knn, cached.knn);
             reused += cache.reused();
+            nearest_reused += cache.nearest_reused();
         }
         assert!(reused > 100, "the cache served {reused} rows");
+        assert!(nearest_reused > 100, "the cache served {nearest_reused} rows of nearest segments");
         // Another map is never served from this cache.
         let other = VoxelMap::new(MapConfig::default()).unwrap();
         assert_ne!(other.id(), map.id());

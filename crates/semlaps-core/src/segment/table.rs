@@ -108,45 +108,59 @@ pub(crate) fn nearest_segments_bounded(
     k: usize,
     bound: impl Fn(usize) -> Option<f64> + Sync,
 ) -> Vec<u32> {
-    let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(centroids);
-    let kk = std::num::NonZero::new((k + 1).min(centroids.len())).expect("k > 0");
-    // A little slack, so that rounding in a bound computed elsewhere loses no point.
-    let widen = |d2: f64| d2 * (1.0 + 1e-9) + 1e-18;
-    centroids
-        .par_iter()
-        .enumerate()
-        .flat_map_iter(|(l, c)| {
-            if k == 1 {
-                return vec![l as u32];
-            }
-            let within = |radius: f64| {
-                let mut found: Vec<(f64, u32)> = tree
-                    .within_unsorted::<SquaredEuclidean>(c, widen(radius))
-                    .iter()
-                    .map(|nn| (nn.distance, nn.item as u32))
-                    .filter(|&(_, j)| j != l as u32)
-                    .collect();
-                found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                found
-            };
-            let mut others = bound(l).map(within).filter(|o| o.len() + 1 >= k);
-            if others.is_none() {
-                // One more than needed: the extra one shows whether a tie straddles the last
-                // place, and only then (or when coincident points crowded the segment itself
-                // out) does every point up to that distance have to be looked at.
-                let found = tree.nearest_n::<SquaredEuclidean>(c, kk);
-                let mut near: Vec<(f64, u32)> =
-                    found.iter().map(|nn| (nn.distance, nn.item as u32)).filter(|&(_, j)| j != l as u32).collect();
-                near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                let settled = near.len() < found.len() && (near.len() < k || near[k - 1].0 > near[k - 2].0);
-                others = Some(if settled { near } else { within(near.last().map_or(0.0, |o| o.0)) });
-            }
-            let mut row = Vec::with_capacity(k);
-            row.push(l as u32);
-            row.extend(others.expect("a search").iter().map(|o| o.1).take(k - 1));
-            row
-        })
-        .collect()
+    let search = NearestSearch::new(centroids, k);
+    centroids.par_iter().enumerate().flat_map_iter(|(l, _)| search.row(l, bound(l))).collect()
+}
+
+/// The k-nearest search of `nearest_segments`, one row at a time.
+pub(crate) struct NearestSearch<'a> {
+    tree: ImmutableKdTree<f64, 3>,
+    centroids: &'a [[f64; 3]],
+    k: usize,
+}
+
+impl<'a> NearestSearch<'a> {
+    pub(crate) fn new(centroids: &'a [[f64; 3]], k: usize) -> Self {
+        NearestSearch { tree: ImmutableKdTree::new_from_slice(centroids), centroids, k }
+    }
+
+    /// Row `l`: itself, then its k - 1 nearest others, nearest first, ties by index.
+    /// `bound` as in `nearest_segments_bounded`.
+    pub(crate) fn row(&self, l: usize, bound: Option<f64>) -> Vec<u32> {
+        let (tree, c, k) = (&self.tree, &self.centroids[l], self.k);
+        if k == 1 {
+            return vec![l as u32];
+        }
+        // A little slack, so that rounding in a bound computed elsewhere loses no point.
+        let widen = |d2: f64| d2 * (1.0 + 1e-9) + 1e-18;
+        let within = |radius: f64| {
+            let mut found: Vec<(f64, u32)> = tree
+                .within_unsorted::<SquaredEuclidean>(c, widen(radius))
+                .iter()
+                .map(|nn| (nn.distance, nn.item as u32))
+                .filter(|&(_, j)| j != l as u32)
+                .collect();
+            found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            found
+        };
+        let mut others = bound.map(within).filter(|o| o.len() + 1 >= k);
+        if others.is_none() {
+            // One more than needed: the extra one shows whether a tie straddles the last
+            // place, and only then (or when coincident points crowded the segment itself
+            // out) does every point up to that distance have to be looked at.
+            let kk = std::num::NonZero::new((k + 1).min(self.centroids.len())).expect("k > 0");
+            let found = tree.nearest_n::<SquaredEuclidean>(c, kk);
+            let mut near: Vec<(f64, u32)> =
+                found.iter().map(|nn| (nn.distance, nn.item as u32)).filter(|&(_, j)| j != l as u32).collect();
+            near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let settled = near.len() < found.len() && (near.len() < k || near[k - 1].0 > near[k - 2].0);
+            others = Some(if settled { near } else { within(near.last().map_or(0.0, |o| o.0)) });
+        }
+        let mut row = Vec::with_capacity(k);
+        row.push(l as u32);
+        row.extend(others.expect("a search").iter().map(|o| o.1).take(k - 1));
+        row
+    }
 }
 
 #[cfg(test)]
