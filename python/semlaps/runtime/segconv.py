@@ -83,6 +83,15 @@ class SegConvRuntime:
         return softmax(logits)
 
 
+def _distinct(ids: np.ndarray) -> bool:
+    """Whether no id repeats. Ids come ascending from QPOS: checking that is a pass,
+    where np.unique took most of a millisecond."""
+    if (ids[1:] > ids[:-1]).all():
+        return True
+    ordered = np.sort(ids)
+    return bool((ordered[1:] != ordered[:-1]).all())
+
+
 @dataclass
 class UpdateStats:
     segments: int
@@ -112,7 +121,7 @@ class IncrementalSegConv:
         rt.check(inputs)
         ids = np.asarray(ids, np.int64)
         s = len(ids)
-        if ids.shape != (s,) or s != len(inputs["features"]) or len(np.unique(ids)) != s:
+        if ids.shape != (s,) or s != len(inputs["features"]) or not _distinct(ids):
             raise ValueError("ids must be one distinct id per segment")
         # Where each segment was in the last run (-1: new).
         old = np.full(s, -1, np.int64)
