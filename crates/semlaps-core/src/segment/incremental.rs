@@ -356,13 +356,13 @@ impl IncrementalQpos {
         (0..self.segments.len() as u32).filter(|&id| self.segments[id as usize].stats.count > 0).collect()
     }
 
-    /// The elements of segment `id`, block by block: (block key, voxel indices in the block).
     /// The update that last created or changed segment `id` (0 if it does not exist):
     /// while it stays the same, so do the segment's elements.
     pub fn generation(&self, id: u32) -> u64 {
         self.segments.get(id as usize).map_or(0, |s| if s.stats.count > 0 { s.generation } else { 0 })
     }
 
+    /// The elements of segment `id`, block by block: (block key, voxel indices in the block).
     pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, impl Iterator<Item = usize> + '_)> + '_ {
         self.segments.get(id as usize).into_iter().flat_map(move |s| {
             s.blocks.iter().map(move |&(b, _)| {
@@ -604,14 +604,19 @@ impl IncrementalQpos {
                 let e = *self.blocks[b as usize].get(local).expect("planned element");
                 touch(&mut before, &self.segments, e.segment);
                 let seg = &mut self.segments[e.segment as usize];
-                seg.stats.remove(&e.pos, &e.normal);
                 if i != NONE {
                     let (c, n) = (centers[i as usize], normals[i as usize]);
-                    seg.stats.add(&c, &n);
+                    if c == e.pos {
+                        seg.stats.turn(&e.normal, &n);
+                    } else {
+                        seg.stats.remove(&e.pos, &e.normal);
+                        seg.stats.add(&c, &n);
+                    }
                     let el = self.blocks[b as usize].get_mut(local).expect("planned element");
                     el.pos = c;
                     el.normal = n;
                 } else {
+                    seg.stats.remove(&e.pos, &e.normal);
                     seg.count_in(b, -1);
                     self.blocks[b as usize].remove(local);
                     self.elements -= 1;

@@ -42,6 +42,14 @@ impl SegmentStats {
         self.apply(p, n, -1.0);
     }
 
+    /// An element's normal turned from `from` to `to` (its position stayed): only the
+    /// normal sum moves, so the position sums stay exactly as they were.
+    pub fn turn(&mut self, from: &[f64; 3], to: &[f64; 3]) {
+        for k in 0..3 {
+            self.sum_normal[k] += to[k] - from[k];
+        }
+    }
+
     pub fn merge(&mut self, o: &SegmentStats) {
         self.count += o.count;
         for k in 0..3 {
@@ -142,6 +150,14 @@ mod tests {
             }
         }
         assert!(all.approx_eq(&a, 1e-9));
+        // Turning a normal moves the normal sum only: the position sums stay bit for bit.
+        let mut turned = direct;
+        let tilted = [0.6, 0.0, 0.8];
+        turned.turn(&up, &tilted);
+        assert_eq!((turned.count, turned.sum_pos, turned.sum_outer), (direct.count, direct.sum_pos, direct.sum_outer));
+        let mut again = SegmentStats::default();
+        pts.iter().enumerate().for_each(|(i, p)| again.add(p, if i == 0 { &tilted } else { &up }));
+        assert!(turned.approx_eq(&again, 1e-12));
         // A plane z = 1 has zero variance along z and normal +z.
         assert!(direct.covariance()[(2, 2)].abs() < 1e-12);
         assert!((direct.normal() - Vector3::z()).norm() < 1e-12);
