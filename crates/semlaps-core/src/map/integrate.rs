@@ -18,9 +18,16 @@ pub struct Update {
     pub allocated: usize,
 }
 
-/// Rays cast across the image width when looking for the blocks a frame touches (at
-/// 640 px, every 3rd pixel: at 8 m three pixels span 4 cm, a quarter of a 16 cm block).
-const TOUCH_SAMPLES_ACROSS: usize = 200;
+/// Neighbouring rays cast to find the blocks a frame touches are at most this many
+/// blocks apart at the frame's farthest depth (at 640 px and 8 m every 2nd pixel, at
+/// 4 m every 5th; at 320 px half as many).
+const TOUCH_SPACING_BLOCKS: f64 = 0.25;
+
+/// Pixels between those rays, across and down.
+fn touch_stride(k: &Intrinsics, farthest: f32, block_size: f64) -> usize {
+    let pixels = TOUCH_SPACING_BLOCKS * block_size * k.fx.min(k.fy) / farthest as f64;
+    (pixels.floor() as usize).max(1)
+}
 
 /// floor() as a cast: the libm call showed up in profiles.
 #[inline]
@@ -31,6 +38,22 @@ fn fast_floor(x: f64) -> i32 {
     } else {
         i
     }
+}
+
+/// The farthest depth in [dmin, dmax] (at least 1 mm), 16 lanes at a time: a plain
+/// fold is one long dependency chain that does not vectorise.
+fn farthest_valid(depth: &[f32], dmin: f32, dmax: f32) -> f32 {
+    let mut lanes = [1e-3f32; 16];
+    let chunks = depth.chunks_exact(16);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (far, &d) in lanes.iter_mut().zip(chunk) {
+            // NaN fails both comparisons.
+            let d = if d >= dmin && d <= dmax { d } else { 0.0 };
+            *far = if d > *far { d } else { *far };
+        }
+    }
+    rest.iter().chain(&lanes).fold(1e-3, |far, &d| if d >= dmin && d <= dmax && d > far { d } else { far })
 }
 
 impl VoxelMap {
@@ -52,9 +75,11 @@ impl VoxelMap {
         if !depth.iter().any(|&d| valid(d)) {
             return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
         }
+        let farthest = farthest_valid(depth, dmin, dmax);
 
         // 1. Blocks the truncation band touches, gathered per row band in parallel.
-        let touched = self.touched_blocks(depth, k, pose, &valid, (w / TOUCH_SAMPLES_ACROSS).max(1));
+        let block_size = self.config.voxel_size as f64 * BLOCK_SIDE as f64;
+        let touched = self.touched_blocks(depth, k, pose, &valid, touch_stride(k, farthest, block_size));
         let new: Vec<BlockKey> = touched.iter().filter(|key| !self.index.contains_key(*key)).copied().collect();
         if self.blocks.len() + new.len() > self.config.max_blocks {
             return Err(Error::invalid(format!(
@@ -234,6 +259,25 @@ mod tests {
     /// A camera at the origin looking along +z at a wall z = 1 m.
     fn wall_frame(k: &Intrinsics) -> Vec<f32> {
         vec![1.0; k.width * k.height]
+    }
+
+    #[test]
+    fn rays_that_find_blocks_are_spaced_by_the_farthest_valid_depth() {
+        // 35 values: two chunks of 16 and a remainder; invalid values (NaN, out of range) do not count.
+        let mut depth = vec![1.0f32; 35];
+        depth[3] = f32::NAN;
+        depth[20] = 9.5; // beyond max_depth
+        depth[33] = 3.5; // in the remainder
+        assert_eq!(farthest_valid(&depth, 0.1, 8.0), 3.5);
+        depth[7] = 4.0;
+        assert_eq!(farthest_valid(&depth, 0.1, 8.0), 4.0);
+        assert_eq!(farthest_valid(&[0.0, f32::NAN], 0.1, 8.0), 1e-3);
+        // A quarter of a 16 cm block at that depth: at 640 px (fx 577.87) every 5th pixel
+        // at 4 m, every 2nd at 8 m; never less than every pixel.
+        let k = Intrinsics::scannet_like(640, 480);
+        assert_eq!(touch_stride(&k, 4.0, 0.16), 5);
+        assert_eq!(touch_stride(&k, 8.0, 0.16), 2);
+        assert_eq!(touch_stride(&k, 100.0, 0.16), 1);
     }
 
     #[test]
