@@ -71,7 +71,7 @@ pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32
 
 /// A hint that `value` is read soon (nothing where the target has no such instruction).
 #[inline(always)]
-fn prefetch<T>(value: &T) {
+pub(super) fn prefetch<T>(value: &T) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: a prefetch never faults and reads nothing into the program; the pointer comes from a reference.
     unsafe {

@@ -3,7 +3,8 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use super::{blocks_in_image_order, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE};
+use super::fusion::prefetch;
+use super::{blocks_in_image_order, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -124,57 +125,63 @@ impl VoxelMap {
                 let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
                 let mut any = false;
                 let (w_f, h_f) = (w as f32, h as f32);
+                // All voxels projected first (rows of eight in one branch-free pass, which
+                // vectorises), their depth pixels prefetched, then the updates: the depth
+                // reads are scattered over the image, and requested together they overlap.
+                let mut cam_z = [0f32; BLOCK_VOXELS];
+                let mut pix = [u32::MAX; BLOCK_VOXELS];
                 for z in 0..BLOCK_SIDE {
                     for y in 0..BLOCK_SIDE {
-                        // A row of voxels projected in one branch-free pass (it vectorises),
-                        // then updated where the projection landed on a valid pixel.
                         // Camera coordinates stepped along the block's axes (no matrix product per voxel).
                         let row = c0 + ay * y as f32 + az * z as f32;
-                        let mut cam_z = [0f32; BLOCK_SIDE];
-                        let mut pix = [u32::MAX; BLOCK_SIDE];
+                        let base = voxel_index(0, y, z);
                         for x in 0..BLOCK_SIDE {
                             let c = row + ax * x as f32;
                             let iz = 1.0 / c.z;
                             let u = fx * c.x * iz + cx + 0.5;
                             let v = fy * c.y * iz + cy + 0.5;
                             let inside = c.z > 1e-6 && u >= 0.0 && u < w_f && v >= 0.0 && v < h_f;
-                            cam_z[x] = c.z;
+                            cam_z[base + x] = c.z;
                             let p = (v as u32).wrapping_mul(w as u32).wrapping_add(u as u32);
-                            pix[x] = if inside { p } else { u32::MAX };
-                        }
-                        for x in 0..BLOCK_SIDE {
-                            if pix[x] == u32::MAX {
-                                continue;
-                            }
-                            let pix = pix[x] as usize;
-                            let d = depth[pix];
-                            if !valid(d) {
-                                continue;
-                            }
-                            let sdf = d - cam_z[x];
-                            if sdf < -trunc {
-                                continue; // behind the surface: unknown
-                            }
-                            let vi = voxel_index(x, y, z);
-                            let tsdf = (sdf * inv_trunc).min(1.0);
-                            let w_old = block.weight[vi];
-                            let w_new = (w_old + 1.0).min(max_weight);
-                            let inv = 1.0 / (w_old + 1.0);
-                            let fused = (block.tsdf[vi] * w_old + tsdf) * inv;
-                            block.tsdf[vi] = fused;
-                            block.set_masks(vi, fused, label_band);
-                            if let Some(col) = color {
-                                if sdf < trunc {
-                                    let rgb = &col[3 * pix..3 * pix + 3];
-                                    for (acc, &c) in block.color[vi].iter_mut().zip(rgb) {
-                                        *acc = (*acc * w_old + c as f32) * inv;
-                                    }
-                                }
-                            }
-                            block.weight[vi] = w_new;
-                            any = true;
+                            pix[base + x] = if inside { p } else { u32::MAX };
                         }
                     }
+                }
+                for &p in &pix {
+                    if p != u32::MAX {
+                        prefetch(&depth[p as usize]);
+                    }
+                }
+                for vi in 0..BLOCK_VOXELS {
+                    if pix[vi] == u32::MAX {
+                        continue;
+                    }
+                    let pix = pix[vi] as usize;
+                    let d = depth[pix];
+                    if !valid(d) {
+                        continue;
+                    }
+                    let sdf = d - cam_z[vi];
+                    if sdf < -trunc {
+                        continue; // behind the surface: unknown
+                    }
+                    let tsdf = (sdf * inv_trunc).min(1.0);
+                    let w_old = block.weight[vi];
+                    let w_new = (w_old + 1.0).min(max_weight);
+                    let inv = 1.0 / (w_old + 1.0);
+                    let fused = (block.tsdf[vi] * w_old + tsdf) * inv;
+                    block.tsdf[vi] = fused;
+                    block.set_masks(vi, fused, label_band);
+                    if let Some(col) = color {
+                        if sdf < trunc {
+                            let rgb = &col[3 * pix..3 * pix + 3];
+                            for (acc, &c) in block.color[vi].iter_mut().zip(rgb) {
+                                *acc = (*acc * w_old + c as f32) * inv;
+                            }
+                        }
+                    }
+                    block.weight[vi] = w_new;
+                    any = true;
                 }
                 if any {
                     block.updated = revision;
