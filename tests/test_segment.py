@@ -13,16 +13,21 @@ from semlaps.segments import map_segments
 from semlaps.synthetic import SyntheticSequence
 
 
-@pytest.fixture(scope="module")
-def room():
-    """Surface voxels of a Kinect-noise map, with the GT instance and class of each."""
-    seq = SyntheticSequence(seed=11, frames=121, width=320, height=240, sensor="kinect", kind="living")
+def living_room(seed: int):
+    """Surface voxels of a Kinect-noise map of a synthetic living room, with the GT
+    instance and class of each."""
+    seq = SyntheticSequence(seed=seed, frames=121, width=320, height=240, sensor="kinect", kind="living")
     s = integrate_sequence(seq, every=4).surface(min_weight=2.0)
     gt = seq.scene.gt_mesh()
     _, idx = cKDTree(gt["vertices"]).query(s["centers"])
     truth = gt["instances"][idx].astype(np.uint32)
     classes = nyu40_to_scannet20(gt["labels"][idx]).astype(np.uint32)
     return (s["voxels"], s["centers"], s["normals"]), truth, classes
+
+
+@pytest.fixture(scope="module")
+def room():
+    return living_room(11)
 
 
 def felzenszwalb_at(args, target, truth, classes):
@@ -58,14 +63,21 @@ def test_qpos_segments_have_the_expected_size_and_keep_to_objects(room):
         assert seg.max() + 1 == m["segments"] == len(np.unique(seg))
 
 
-def test_qpos_beats_felzenszwalb_at_equal_segment_count(room):
-    # Measured on this room: QPOS USE 0.181 / OSE 0.0186 against 0.221 / 0.0193 for the
-    # best Felzenszwalb setting at the same count (a bedroom scene favours FH on OSE).
-    args, truth, classes = room
-    q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
-    fh = felzenszwalb_at(args, q["segments"], truth, classes)
-    assert q["use"] < fh["use"] and q["ose"] < fh["ose"], (q, fh)
-    assert q["std_size"] < 0.5 * fh["std_size"], "QPOS segments are far more uniform in size"
+def test_qpos_against_felzenszwalb_at_equal_segment_count(room):
+    # Four living rooms, against the best Felzenszwalb setting at the same segment count.
+    # Measured (USE / OSE): QPOS 0.182 / 0.021, 0.349 / 0.044, 0.300 / 0.063, 0.206 / 0.031;
+    # Felzenszwalb 0.221 / 0.019, 0.526 / 0.043, 0.368 / 0.041, 0.301 / 0.035. QPOS has
+    # the lower USE in every room, but not the lower OSE: that differs room by room, and
+    # on the first room it flipped when 7 of 64k surface voxels changed.
+    q_use, q_ose, fh_use, fh_ose = [], [], [], []
+    for args, truth, classes in [room, *(living_room(seed) for seed in (12, 13, 14))]:
+        q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
+        fh = felzenszwalb_at(args, q["segments"], truth, classes)
+        assert q["use"] < fh["use"], (q, fh)
+        assert q["std_size"] < 0.5 * fh["std_size"], "QPOS segments are far more uniform in size"
+        q_use.append(q["use"]), q_ose.append(q["ose"]), fh_use.append(fh["use"]), fh_ose.append(fh["ose"])
+    assert np.mean(q_use) < 0.8 * np.mean(fh_use), (q_use, fh_use)
+    assert np.mean(q_ose) < 1.25 * np.mean(fh_ose), (q_ose, fh_ose)
 
 
 def test_qpos_against_the_supervoxel_baseline_at_equal_segment_count(room):
