@@ -67,7 +67,7 @@ def test_demo_maps_the_scene_with_the_shipped_lpn(tmp_path):
     assert "(lpn-small-rgbd, 3 views)" in r.stdout, r.stdout
     fused = float(re.search(r"Bayesian fusion: +mIoU ([0-9.]+)", r.stdout).group(1))
     refined = float(re.search(r"\+ SegConvNet: +mIoU ([0-9.]+)", r.stdout).group(1))
-    # Measured: 63.4 fused, 77.9 refined (over only 20 frames, 7 % of the room: 73.6 -> 75.2).
+    # Measured: 63.4 fused, 78.4 refined (earlier, over only 20 frames, 7 % of the room: 73.6 -> 75.2).
     assert fused > 55.0 and refined > fused + 5.0, r.stdout
     for stage in ("qpos", "segconv", "Hz median"):
         assert stage in r.stdout
