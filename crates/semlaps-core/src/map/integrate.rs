@@ -208,10 +208,13 @@ impl VoxelMap {
         // Samples along each ray through the band, at most half a block apart.
         let steps = ((2.0 * trunc / (0.5 * block_size)).ceil() as usize).max(2);
         let rows: Vec<usize> = (0..h).step_by(stride).collect();
-        // Rays are cast in the world frame: origin and per-pixel direction.
-        let origin = pose.translation.vector;
-        let rot = pose.rotation.to_rotation_matrix().into_inner();
+        // Rays are cast in the world frame and in block units: the origin, and per pixel a
+        // direction stepped along the row (no matrix product per pixel).
         let inv_block = 1.0 / block_size;
+        let origin = pose.translation.vector * inv_block;
+        let rot = pose.rotation.to_rotation_matrix().into_inner();
+        let along_row = rot.column(0) * (stride as f64 / k.fx * inv_block);
+        let offsets: Vec<f64> = (0..=steps).map(|s| -trunc + 2.0 * trunc * s as f64 / steps as f64).collect();
         let sets: Vec<FxHashSet<BlockKey>> = rows
             .par_chunks(8)
             .map(|chunk| {
@@ -220,18 +223,19 @@ impl VoxelMap {
                 // recent keys spares most hash-set inserts.
                 let mut recent = [[i32::MIN; 3]; 64];
                 for &y in chunk {
-                    for x in (0..w).step_by(stride) {
+                    let row_start = rot * k.ray(0.0, y as f64) * inv_block;
+                    for (i, x) in (0..w).step_by(stride).enumerate() {
                         let d = depth[y * w + x];
                         if !valid(d) {
                             continue;
                         }
-                        let dir = rot * k.ray(x as f64, y as f64);
-                        for s in 0..=steps {
-                            let t = d as f64 - trunc + 2.0 * trunc * s as f64 / steps as f64;
+                        let dir = row_start + along_row * i as f64;
+                        for &offset in &offsets {
+                            let t = d as f64 + offset;
                             if t <= 0.0 {
                                 continue;
                             }
-                            let p = (origin + dir * t) * inv_block;
+                            let p = origin + dir * t;
                             let key = [fast_floor(p.x), fast_floor(p.y), fast_floor(p.z)];
                             let slot = (key[0].wrapping_mul(73_856_093)
                                 ^ key[1].wrapping_mul(19_349_663)
