@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::{blocks_in_image_order, nearest_pixel, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use super::{blocks_in_image_order, nearest_pixel, prefetch, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -67,18 +67,6 @@ pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32
         },
     );
     Ok((interleaved, labels))
-}
-
-/// A hint that `value` is read soon (nothing where the target has no such instruction).
-#[inline(always)]
-pub(super) fn prefetch<T>(value: &T) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch never faults and reads nothing into the program; the pointer comes from a reference.
-    unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((value as *const T).cast::<i8>())
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = value;
 }
 
 /// Multiplies `obs` (floored) into `prior` and renormalises. Written as lanes of eight

@@ -3,8 +3,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use super::fusion::prefetch;
-use super::{blocks_in_image_order, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use super::{blocks_in_image_order, prefetch, voxel_index, Block, BlockKey, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -20,8 +19,8 @@ pub struct Update {
 }
 
 /// Neighbouring rays cast to find the blocks a frame touches are at most this many
-/// blocks apart at the frame's farthest depth (at 640 px and 8 m every 2nd pixel, at
-/// 4 m every 5th; at 320 px half as many).
+/// blocks apart at the frame's farthest depth: at 640 px (fx 578) and 0.02 m voxels,
+/// every 2nd pixel when it is 8 m, every 5th when 4 m; at 320 px, every pixel and every 2nd.
 const TOUCH_SPACING_BLOCKS: f64 = 0.25;
 
 /// Pixels between those rays, across and down.

@@ -194,6 +194,18 @@ impl Block {
     }
 }
 
+/// A hint that `value` is read soon (nothing where the target has no such instruction).
+#[inline(always)]
+pub(crate) fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and reads nothing into the program; the pointer comes from a reference.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((value as *const T).cast::<i8>())
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
+}
+
 /// Index of the pixel nearest to image coordinate `coord` (pixel centres at integers)
 /// along an axis of `size` pixels, if inside. A plain cast: `round` is a libm call here.
 #[inline]
