@@ -4,7 +4,9 @@
 
 use rayon::prelude::*;
 
-use super::{blocks_in_image_order, nearest_pixel, prefetch, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use super::{
+    blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
+};
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -95,6 +97,121 @@ fn bayes_update(prior: &mut [f32], obs: &[f32]) {
     }
 }
 
+/// Blocks fused one after the other by a task, so that each can prefetch for the next.
+const RUN_OF_BLOCKS: usize = 16;
+
+/// A voxel in view: (voxel index, depth in the camera, depth pixel, probability pixel).
+type Seen = (u16, f32, u32, u32);
+
+/// What fusing one frame reads, shared by the blocks.
+struct Frame<'a> {
+    probs: &'a [f32],
+    classes: usize,
+    depth: &'a [f32],
+    width: usize,
+    height: usize,
+    depth_range: (f32, f32),
+    tolerance: f32,
+    /// World to camera.
+    rot: nalgebra::Matrix3<f32>,
+    tr: nalgebra::Vector3<f32>,
+    /// fx, fy, cx, cy.
+    focal: (f32, f32, f32, f32),
+    voxel_size: f32,
+    /// The probability pixel under each depth column, and the row offset under each depth row.
+    prob_col: Vec<usize>,
+    prob_row: Vec<usize>,
+}
+
+/// Requests the label slots of the voxels in a block's label band.
+fn prefetch_label_slots(block: &Block) {
+    if let Some(store) = &block.labels {
+        for (run, &word) in block.label_band.iter().enumerate() {
+            if word != 0 {
+                // 64 slots of 2 bytes: two cache lines.
+                prefetch(&store.slot[run * 64]);
+                prefetch(&store.slot[run * 64 + 32]);
+            }
+        }
+    }
+}
+
+impl Frame<'_> {
+    /// The voxels of the block's label band (a mask integration keeps: reading the distance
+    /// field was a quarter of fusion's time) that project into the image, as (voxel, depth
+    /// in the camera, depth pixel, probability pixel), into `seen`. Requests the lines that
+    /// fusing them will read, scattered and mostly cache misses (prefetch hints).
+    #[inline]
+    fn project(&self, key: BlockKey, block: &Block, seen: &mut Vec<Seen>) {
+        let (c, w, h, vs) = (self.classes, self.width, self.height, self.voxel_size);
+        let (fx, fy, cx, cy) = self.focal;
+        let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
+        let c0 = self.rot
+            * nalgebra::Vector3::new((origin[0] + 0.5) * vs, (origin[1] + 0.5) * vs, (origin[2] + 0.5) * vs)
+            + self.tr;
+        let (ax, ay, az) = (self.rot.column(0) * vs, self.rot.column(1) * vs, self.rot.column(2) * vs);
+        seen.clear();
+        for (run, &word) in block.label_band.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                let i = run * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
+                // Camera coordinates stepped along the block's axes (no matrix product per voxel).
+                let cam = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
+                if cam.z <= 1e-6 {
+                    continue;
+                }
+                let inv_z = 1.0 / cam.z;
+                let (Some(u), Some(v)) =
+                    (nearest_pixel(fx * cam.x * inv_z + cx, w), nearest_pixel(fy * cam.y * inv_z + cy, h))
+                else {
+                    continue;
+                };
+                let (di, px) = (v * w + u, self.prob_row[v] + self.prob_col[u]);
+                prefetch(&self.depth[di]);
+                prefetch(&self.probs[px * c]);
+                prefetch(&self.probs[px * c + c - 1]);
+                if let Some(store) = &block.labels {
+                    let s = store.slot[i] as usize;
+                    if s != LabelStore::NONE as usize {
+                        prefetch(&store.probs[s * c]);
+                        prefetch(&store.probs[s * c + c - 1]);
+                    }
+                }
+                seen.push((i as u16, cam.z, di as u32, px as u32));
+            }
+        }
+    }
+
+    /// Fuses the frame into the voxels `project` found in `block` where the measured depth
+    /// agrees; returns how many.
+    #[inline]
+    fn fuse_seen(&self, block: &mut Block, seen: &[Seen]) -> usize {
+        let c = self.classes;
+        let (dmin, dmax) = self.depth_range;
+        let mut fused = 0;
+        for &(vi, z, di, px) in seen.iter() {
+            let d = self.depth[di as usize];
+            if !(d.is_finite() && d >= dmin && d <= dmax) || (d - z).abs() > self.tolerance {
+                continue;
+            }
+            let (vi, px) = (vi as usize, px as usize);
+            let store = block.labels.get_or_insert_with(LabelStore::new);
+            if store.slot[vi] == LabelStore::NONE {
+                store.slot[vi] = store.observations.len() as u16;
+                store.observations.push(0);
+                store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
+            }
+            let s = store.slot[vi] as usize;
+            bayes_update(&mut store.probs[s * c..(s + 1) * c], &self.probs[px * c..(px + 1) * c]);
+            store.observations[s] += 1;
+            fused += 1;
+        }
+        fused
+    }
+}
+
 impl VoxelMap {
     /// Fuses `probs` (possibly at a lower resolution than depth, same field of view) into
     /// the voxels that `depth` (metres, seen with `k` from `pose`) shows: a voxel is seen
@@ -171,98 +288,59 @@ impl VoxelMap {
 
         self.revision += 1;
         let revision = self.revision;
-        let vs = self.config.voxel_size;
         let world_to_cam = pose.inverse();
-        let rot = world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>();
-        let tr = world_to_cam.translation.vector.cast::<f32>();
-        let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         // The probability pixel under each depth pixel (pixel centres at integers), as a
         // row offset plus a column.
         let scaled = |i: usize, from: usize, to: usize| {
             nearest_pixel((i as f32 + 0.5) * to as f32 / from as f32 - 0.5, to).unwrap_or(to - 1)
         };
-        let prob_col: Vec<usize> = (0..w).map(|u| scaled(u, w, probs.width)).collect();
-        let prob_row: Vec<usize> = (0..h).map(|v| scaled(v, h, probs.height) * probs.width).collect();
-        let ordered = blocks_in_image_order(&mut self.blocks, &self.keys, &selected, vs, &world_to_cam, k);
+        let frame = Frame {
+            probs: probs.data,
+            classes: c,
+            depth,
+            width: w,
+            height: h,
+            depth_range: (dmin, dmax),
+            tolerance,
+            rot: world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>(),
+            tr: world_to_cam.translation.vector.cast::<f32>(),
+            focal: (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32),
+            voxel_size: self.config.voxel_size,
+            prob_col: (0..w).map(|u| scaled(u, w, probs.width)).collect(),
+            prob_row: (0..h).map(|v| scaled(v, h, probs.height) * probs.width).collect(),
+        };
+        let mut ordered =
+            blocks_in_image_order(&mut self.blocks, &self.keys, &selected, frame.voxel_size, &world_to_cam, k);
         let keys = &self.keys;
         let results: Vec<(BlockKey, usize)> = ordered
-            .into_par_iter()
-            // Per-task scratch: the band voxels of a block, then those that project into the image.
+            .par_chunks_mut(RUN_OF_BLOCKS)
+            // Per-task scratch: the band voxels of a block that project into the image.
             .map_init(
-                || (Vec::with_capacity(BLOCK_VOXELS), Vec::with_capacity(BLOCK_VOXELS)),
-                |(band_voxels, seen), (i, block)| {
-                    let key = keys[i];
-                    let origin = key.map(|v| (v * BLOCK_SIDE as i32) as f32);
-                    let c0 =
-                        rot * nalgebra::Vector3::new(
-                            (origin[0] + 0.5) * vs,
-                            (origin[1] + 0.5) * vs,
-                            (origin[2] + 0.5) * vs,
-                        ) + tr;
-                    let (ax, ay, az) = (rot.column(0) * vs, rot.column(1) * vs, rot.column(2) * vs);
-                    // The voxels near the surface, then those of them inside the image: all
-                    // projected before any is fused, so that the depth and probability reads,
-                    // scattered over rows and mostly cache misses, are requested together
-                    // (prefetch hints) instead of one at a time.
-                    // The block's label-band mask (kept by integration), not its distance
-                    // field: reading 4 KiB per block was a quarter of fusion's time.
-                    band_voxels.clear();
-                    for (run, &word) in block.label_band.iter().enumerate() {
-                        let mut bits = word;
-                        while bits != 0 {
-                            band_voxels.push((run * 64) as u16 + bits.trailing_zeros() as u16);
-                            bits &= bits - 1;
+                || Vec::with_capacity(BLOCK_VOXELS),
+                |seen, run| {
+                    // Each block's first reads (its masks, then its label slots) are cache
+                    // misses: they are requested ahead, the slots one block ahead.
+                    for (_, block) in run.iter() {
+                        prefetch(&block.label_band);
+                        prefetch(&block.labels);
+                    }
+                    let mut out = Vec::with_capacity(run.len());
+                    for j in 0..run.len() {
+                        if let Some((_, next)) = run.get(j + 1) {
+                            prefetch_label_slots(next);
+                        }
+                        let (i, block) = &mut run[j];
+                        frame.project(keys[*i], block, seen);
+                        let fused = frame.fuse_seen(block, seen);
+                        if fused > 0 {
+                            block.updated = revision;
+                            out.push((keys[*i], fused));
                         }
                     }
-                    seen.clear();
-                    for &vi in band_voxels.iter() {
-                        let i = vi as usize;
-                        let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
-                        // Camera coordinates stepped along the block's axes (no matrix product per voxel).
-                        let cam = c0 + ax * x as f32 + ay * y as f32 + az * z as f32;
-                        if cam.z <= 1e-6 {
-                            continue;
-                        }
-                        let inv_z = 1.0 / cam.z;
-                        let (Some(u), Some(v)) =
-                            (nearest_pixel(fx * cam.x * inv_z + cx, w), nearest_pixel(fy * cam.y * inv_z + cy, h))
-                        else {
-                            continue;
-                        };
-                        let (di, px) = (v * w + u, prob_row[v] + prob_col[u]);
-                        prefetch(&depth[di]);
-                        prefetch(&probs.data[px * c]);
-                        prefetch(&probs.data[px * c + c - 1]);
-                        seen.push((vi, cam.z, di as u32, px as u32));
-                    }
-                    let mut fused = 0;
-                    for &(vi, z, di, px) in seen.iter() {
-                        let d = depth[di as usize];
-                        if !valid(d) || (d - z).abs() > tolerance {
-                            continue;
-                        }
-                        let (vi, px) = (vi as usize, px as usize);
-                        let obs = &probs.data[px * c..(px + 1) * c];
-                        let store = block.labels.get_or_insert_with(LabelStore::new);
-                        if store.slot[vi] == LabelStore::NONE {
-                            store.slot[vi] = store.observations.len() as u16;
-                            store.observations.push(0);
-                            store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
-                        }
-                        let s = store.slot[vi] as usize;
-                        bayes_update(&mut store.probs[s * c..(s + 1) * c], obs);
-                        store.observations[s] += 1;
-                        fused += 1;
-                    }
-                    if fused > 0 {
-                        block.updated = revision;
-                        Some((key, fused))
-                    } else {
-                        None
-                    }
+                    out
                 },
             )
-            .flatten()
+            .flatten_iter()
             .collect();
         Ok(FuseUpdate {
             revision,
