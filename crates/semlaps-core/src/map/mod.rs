@@ -206,6 +206,18 @@ pub(crate) fn prefetch<T>(value: &T) {
     let _ = value;
 }
 
+/// `prefetch` for every cache line of `values`.
+#[inline]
+pub(crate) fn prefetch_lines<T>(values: &[T]) {
+    const LINE: usize = 64;
+    let bytes = std::mem::size_of_val(values);
+    let start = values.as_ptr().cast::<u8>();
+    for offset in (0..bytes).step_by(LINE) {
+        // SAFETY: the offset lies inside `values`, so the pointer stays in its allocation.
+        prefetch(unsafe { &*start.add(offset) });
+    }
+}
+
 /// Index of the pixel nearest to image coordinate `coord` (pixel centres at integers)
 /// along an axis of `size` pixels, if inside. A plain cast: `round` is a libm call here.
 #[inline]

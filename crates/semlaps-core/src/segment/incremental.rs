@@ -26,7 +26,7 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::map::{prefetch_lines, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -571,6 +571,10 @@ impl IncrementalQpos {
             .map(|(key, list)| {
                 let Some(&b) = self.block_index.get(key) else { return (Vec::new(), list.clone()) };
                 let blk = &self.blocks[b as usize];
+                // The reads below, in voxel order, are scattered over the block's elements
+                // (kept in insertion order): all of them are requested first.
+                prefetch_lines(&blk.slot);
+                prefetch_lines(&blk.items);
                 let mut listed = [0u64; BLOCK_VOXELS / 64];
                 let (mut changed, mut new) = (Vec::new(), Vec::new());
                 for &(local, i) in list {
