@@ -5,7 +5,8 @@
 use rayon::prelude::*;
 
 use super::{
-    blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
+    blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, MapConfig, VoxelMap, BLOCK_SIDE,
+    BLOCK_VOXELS,
 };
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
@@ -110,7 +111,7 @@ struct Frame<'a> {
     depth: &'a [f32],
     width: usize,
     height: usize,
-    depth_range: (f32, f32),
+    config: &'a MapConfig,
     tolerance: f32,
     /// World to camera.
     rot: nalgebra::Matrix3<f32>,
@@ -189,11 +190,10 @@ impl Frame<'_> {
     #[inline]
     fn fuse_seen(&self, block: &mut Block, seen: &[Seen]) -> usize {
         let c = self.classes;
-        let (dmin, dmax) = self.depth_range;
         let mut fused = 0;
         for &(vi, z, di, px) in seen.iter() {
             let d = self.depth[di as usize];
-            if !(d.is_finite() && d >= dmin && d <= dmax) || (d - z).abs() > self.tolerance {
+            if !self.config.valid_depth(d) || (d - z).abs() > self.tolerance {
                 continue;
             }
             let (vi, px) = (vi as usize, px as usize);
@@ -267,7 +267,7 @@ impl VoxelMap {
             return Err(Error::invalid(format!("tolerance must be positive, got {tolerance}")));
         }
         let (dmin, dmax) = (self.config.min_depth, self.config.max_depth);
-        let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
+        let valid = |d: f32| self.config.valid_depth(d);
 
         if !depth.iter().any(|&d| valid(d)) {
             return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
@@ -300,7 +300,7 @@ impl VoxelMap {
             depth,
             width: w,
             height: h,
-            depth_range: (dmin, dmax),
+            config: &self.config,
             tolerance,
             rot: world_to_cam.rotation.to_rotation_matrix().into_inner().cast::<f32>(),
             tr: world_to_cam.translation.vector.cast::<f32>(),

@@ -71,7 +71,7 @@ impl VoxelMap {
             }
         }
         let (dmin, dmax) = (self.config.min_depth, self.config.max_depth);
-        let valid = |d: f32| d.is_finite() && d >= dmin && d <= dmax;
+        let valid = |d: f32| self.config.valid_depth(d);
         if !depth.iter().any(|&d| valid(d)) {
             return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
         }

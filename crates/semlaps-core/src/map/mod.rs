@@ -72,6 +72,13 @@ impl MapConfig {
         self.voxel_size * self.truncation_voxels
     }
 
+    /// Whether a depth measurement (metres) lies in [min_depth, max_depth]; NaN and
+    /// infinities do not.
+    #[inline]
+    pub fn valid_depth(&self, d: f32) -> bool {
+        d.is_finite() && d >= self.min_depth && d <= self.max_depth
+    }
+
     /// Voxels with |tsdf| at most this (TSDF units) receive labels: 1.5 voxels, enough for
     /// the surface layer (whose projective distance can exceed half a voxel on slanted
     /// surfaces), few enough to keep fusion cheap.
