@@ -120,7 +120,86 @@ impl BlockElements {
     fn voxel(&self, local: u16) -> Voxel {
         VoxelMap::voxel_at(self.key, local as usize)
     }
+
+    /// Brings the block's elements up to `list`, all of its surface voxels now as (voxel,
+    /// row of `centers` and `normals`), sorted by voxel: elements not listed left the surface,
+    /// those whose normal turned take the new one (and a new centre, if it moved). Returns
+    /// what that does to the sums of each segment involved, and the listed voxels that are
+    /// not elements yet.
+    fn apply_surface(
+        &mut self,
+        list: &[(u16, u32)],
+        centers: &[[f64; 3]],
+        normals: &[[f64; 3]],
+    ) -> (Vec<SegmentDelta>, NewVoxels) {
+        // The reads below, in voxel order, are scattered over the block's elements (kept
+        // in insertion order): all of them are requested first.
+        prefetch_lines(&self.slot);
+        prefetch_lines(&self.items);
+        let mut deltas: Vec<SegmentDelta> = Vec::new();
+        fn delta(deltas: &mut Vec<SegmentDelta>, segment: u32) -> &mut SegmentDelta {
+            match deltas.iter().position(|d| d.segment == segment) {
+                Some(k) => &mut deltas[k],
+                None => {
+                    deltas.push(SegmentDelta { segment, ..Default::default() });
+                    deltas.last_mut().expect("just pushed")
+                }
+            }
+        }
+        let mut listed = [0u64; BLOCK_VOXELS / 64];
+        let mut new = Vec::new();
+        for &(local, i) in list {
+            listed[local as usize / 64] |= 1 << (local % 64);
+            let Some(e) = self.get_mut(local) else {
+                new.push((local, i));
+                continue;
+            };
+            // Every integration nudges the normals of all voxels in view; below the
+            // tolerance the element (and so its segment) is left as it was.
+            let (c, n) = (&centers[i as usize], &normals[i as usize]);
+            let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
+            if *c == e.pos && cos >= NORMAL_TOLERANCE_COS {
+                continue;
+            }
+            let d = delta(&mut deltas, e.segment);
+            if *c == e.pos {
+                for ((acc, to), from) in d.turned.iter_mut().zip(n).zip(e.normal) {
+                    *acc += to - from;
+                }
+            } else {
+                d.removed.add(&e.pos, &e.normal);
+                d.added.add(c, n);
+            }
+            (e.pos, e.normal) = (*c, *n);
+        }
+        // Elements no longer listed left the surface.
+        let mut k = 0;
+        while k < self.items.len() {
+            let e = self.items[k];
+            if listed[e.local as usize / 64] & (1 << (e.local % 64)) == 0 {
+                delta(&mut deltas, e.segment).removed.add(&e.pos, &e.normal);
+                self.remove(e.local); // the last element takes its place
+            } else {
+                k += 1;
+            }
+        }
+        (deltas, new)
+    }
 }
+
+/// What updating a block's elements did to one segment's sums: the elements that left
+/// (or moved away from their old place), those that moved to a new place, and the sum
+/// of the changes of the normals that turned in place.
+#[derive(Default)]
+struct SegmentDelta {
+    segment: u32,
+    removed: SegmentStats,
+    added: SegmentStats,
+    turned: [f64; 3],
+}
+
+/// Voxels of a block that are not elements yet: (voxel in the block, input row).
+type NewVoxels = Vec<(u16, u32)>;
 
 /// A segment: its running sums, and how many of its elements each block holds.
 #[derive(Clone, Debug, Default)]
@@ -278,31 +357,23 @@ static INNER_OFFSETS: [isize; 26] = {
 #[inline]
 fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
     out.clear();
-    // Bit masks built in branch-free passes: which neighbours belong to another segment
-    // (none, for the interior of a segment), and which of those differ from the first
-    // (none, for most boundary elements: they border one segment).
+    // A bit mask built in a branch-free pass (it vectorises): which neighbours belong to
+    // another segment. None do for the interior of a segment, and a boundary element
+    // borders one or two segments: their ids are read at the mask's bits.
     let mut others = 0u32;
     for (k, &id) in ids.iter().enumerate() {
         others |= u32::from((id != NONE) & (id != exclude)) << k;
     }
-    if others == 0 {
-        return;
-    }
-    let first = ids[others.trailing_zeros() as usize];
-    let mut differ = 0u32;
-    for (k, &id) in ids.iter().enumerate() {
-        differ |= u32::from(id != first) << k;
-    }
-    out.push(first);
-    let mut rest = others & differ;
-    while rest != 0 {
-        let id = ids[rest.trailing_zeros() as usize];
-        rest &= rest - 1;
+    while others != 0 {
+        let id = ids[others.trailing_zeros() as usize];
+        others &= others - 1;
         if !out.contains(&id) {
             out.push(id);
         }
     }
-    out.sort_unstable();
+    if out.len() > 1 {
+        out.sort_unstable();
+    }
 }
 
 /// Slot of the empty block that stands for every block not (yet) holding elements, so
@@ -562,68 +633,46 @@ impl IncrementalQpos {
         let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
 
         // 1. Elements of the changed blocks that left the surface, or turned; and the new
-        //    voxels. First what happens in each block (read only, in parallel), then the
-        //    changes, block by block.
-        type Plan = (Vec<(u16, u32)>, Vec<(u16, u32)>);
-        let plans: Vec<Plan> = sorted_blocks
-            .par_iter()
-            .zip(&incoming)
-            .map(|(key, list)| {
-                let Some(&b) = self.block_index.get(key) else { return (Vec::new(), list.clone()) };
-                let blk = &self.blocks[b as usize];
-                // The reads below, in voxel order, are scattered over the block's elements
-                // (kept in insertion order): all of them are requested first.
-                prefetch_lines(&blk.slot);
-                prefetch_lines(&blk.items);
-                let mut listed = [0u64; BLOCK_VOXELS / 64];
-                let (mut changed, mut new) = (Vec::new(), Vec::new());
-                for &(local, i) in list {
-                    listed[local as usize / 64] |= 1 << (local % 64);
-                    let Some(e) = blk.get(local) else {
-                        new.push((local, i));
-                        continue;
-                    };
-                    // Every integration nudges the normals of all voxels in view; below the
-                    // tolerance the element (and so its segment) is left as it was.
-                    let (c, n) = (&centers[i as usize], &normals[i as usize]);
-                    let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
-                    if *c != e.pos || cos < NORMAL_TOLERANCE_COS {
-                        changed.push((local, i));
-                    }
-                }
-                // Elements no longer listed left the surface.
-                let gone = blk.items.iter().filter(|e| listed[e.local as usize / 64] & (1 << (e.local % 64)) == 0);
-                changed.extend(gone.map(|e| (e.local, NONE)));
-                changed.sort_unstable();
-                (changed, new)
+        //    voxels. Every changed block updates its own elements, in parallel, and sums
+        //    what that does to each of its segments; the sums are then applied to the
+        //    segments one block after the other.
+        for (key, list) in sorted_blocks.iter().zip(&incoming) {
+            if !list.is_empty() && !self.block_index.contains_key(key) {
+                self.block_slot(*key); // a block with its first elements
+            }
+        }
+        let mut at: FxHashMap<u32, usize> = FxHashMap::default();
+        for (p, key) in sorted_blocks.iter().enumerate() {
+            if let Some(&b) = self.block_index.get(key) {
+                at.insert(b, p);
+            }
+        }
+        let mut work: Vec<(u32, usize, &mut BlockElements)> = self
+            .blocks
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(b, blk)| at.get(&(b as u32)).map(|&p| (b as u32, p, blk)))
+            .collect();
+        work.sort_unstable_by_key(|w| w.1);
+        let results: Vec<(u32, Vec<SegmentDelta>, NewVoxels)> = work
+            .into_par_iter()
+            .map(|(b, p, blk)| {
+                let (deltas, new) = blk.apply_surface(&incoming[p], centers, normals);
+                (b, deltas, new)
             })
             .collect();
         let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
-        for (key, (changed, new)) in sorted_blocks.iter().zip(plans) {
-            if changed.is_empty() && new.is_empty() {
-                continue;
-            }
-            let b = self.block_slot(*key);
-            for (local, i) in changed {
-                let e = *self.blocks[b as usize].get(local).expect("planned element");
-                touch(&mut before, &self.segments, e.segment);
-                let seg = &mut self.segments[e.segment as usize];
-                if i != NONE {
-                    let (c, n) = (centers[i as usize], normals[i as usize]);
-                    if c == e.pos {
-                        seg.stats.turn(&e.normal, &n);
-                    } else {
-                        seg.stats.remove(&e.pos, &e.normal);
-                        seg.stats.add(&c, &n);
-                    }
-                    let el = self.blocks[b as usize].get_mut(local).expect("planned element");
-                    el.pos = c;
-                    el.normal = n;
-                } else {
-                    seg.stats.remove(&e.pos, &e.normal);
-                    seg.count_in(b, -1);
-                    self.blocks[b as usize].remove(local);
-                    self.elements -= 1;
+        for (b, deltas, new) in results {
+            for d in deltas {
+                touch(&mut before, &self.segments, d.segment);
+                let seg = &mut self.segments[d.segment as usize];
+                seg.stats.subtract(&d.removed);
+                seg.stats.merge(&d.added);
+                seg.stats.shift_normal_sum(&d.turned);
+                let net = d.added.count as i32 - d.removed.count as i32;
+                if net != 0 {
+                    seg.count_in(b, net);
+                    self.elements = (self.elements as i64 + net as i64) as usize;
                 }
             }
             fresh.extend(new.into_iter().map(|(local, i)| (b, local, i)));
@@ -988,7 +1037,7 @@ mod storage_tests {
     #[test]
     fn block_storage_stays_consistent_through_random_updates() {
         // A bumpy sheet around the origin (negative coordinates, many blocks), redrawn a
-        // little differently each update: voxels leave, arrive and turn.
+        // little differently each update: voxels leave, arrive, turn and move.
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
         let mut q = IncrementalQpos::new(QposConfig { expected_size: 20.0, ..Default::default() }, 9.0).unwrap();
         let mut truth: HashMap<Voxel, ([f64; 3], [f64; 3])> = HashMap::new();
@@ -1002,7 +1051,9 @@ mod storage_tests {
                     let v = [x, y, z];
                     let t = rng.random_range(-0.2..0.2f64);
                     let n = [t.sin(), 0.0, t.cos()];
-                    let p = [x as f64 * 0.02, y as f64 * 0.02, z as f64 * 0.02];
+                    // Some centres move a little between updates (off the voxel centre and back).
+                    let nudge = if rng.random_bool(0.1) { 0.003 } else { 0.0 };
+                    let p = [x as f64 * 0.02 + nudge, y as f64 * 0.02, z as f64 * 0.02];
                     if now.insert(v, (p, n)).is_none() {
                         voxels.push(v);
                     }

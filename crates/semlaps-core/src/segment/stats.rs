@@ -45,8 +45,13 @@ impl SegmentStats {
     /// An element's normal turned from `from` to `to` (its position stayed): only the
     /// normal sum moves, so the position sums stay exactly as they were.
     pub fn turn(&mut self, from: &[f64; 3], to: &[f64; 3]) {
-        for k in 0..3 {
-            self.sum_normal[k] += to[k] - from[k];
+        self.shift_normal_sum(&[to[0] - from[0], to[1] - from[1], to[2] - from[2]]);
+    }
+
+    /// Normals that turned in place, `by` the sum of their changes.
+    pub fn shift_normal_sum(&mut self, by: &[f64; 3]) {
+        for (acc, d) in self.sum_normal.iter_mut().zip(by) {
+            *acc += d;
         }
     }
 
@@ -58,6 +63,19 @@ impl SegmentStats {
         }
         for (acc, v) in self.sum_outer.iter_mut().zip(o.sum_outer) {
             *acc += v;
+        }
+    }
+
+    /// Takes out elements summed in `o`, all of which were added before.
+    pub fn subtract(&mut self, o: &SegmentStats) {
+        debug_assert!(self.count >= o.count);
+        self.count -= o.count;
+        for k in 0..3 {
+            self.sum_pos[k] -= o.sum_pos[k];
+            self.sum_normal[k] -= o.sum_normal[k];
+        }
+        for (acc, v) in self.sum_outer.iter_mut().zip(o.sum_outer) {
+            *acc -= v;
         }
     }
 
@@ -150,6 +168,10 @@ mod tests {
             }
         }
         assert!(all.approx_eq(&a, 1e-9));
+        // Subtracting b's sums at once does the same.
+        let mut whole = direct;
+        whole.subtract(&b);
+        assert!(whole.approx_eq(&a, 1e-9));
         // Turning a normal moves the normal sum only: the position sums stay bit for bit.
         let mut turned = direct;
         let tilted = [0.6, 0.0, 0.8];
