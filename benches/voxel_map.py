@@ -2,11 +2,12 @@
 
 Both integrate the same recorded synthetic frames (640x480, Kinect-like depth) at the
 same voxel size and truncation (4 voxels), 8^3-voxel blocks, colour on. Each system runs
-in its own process so its peak memory (max RSS) is its own. Prints median milliseconds
-per frame and the ratio, plus semlaps' fusion and changed-surface extraction times.
+in its own process so its peak memory (max RSS) is its own, in rounds that alternate
+which runs first. Prints median milliseconds per frame of every run, the ratio of each
+round and their median, plus semlaps' fusion and changed-surface extraction times.
 
     pip install open3d-cpu   # bench only; needs Debian's libusb-1.0-0
-    python benches/voxel_map.py [--frames 60]
+    python benches/voxel_map.py [--frames 60] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -100,9 +101,21 @@ def median_ms(xs: list[float], skip: int = 3) -> float:
     return statistics.median(xs[skip:]) * 1000.0
 
 
+def run_child(system: str, data_path: Path, voxel_size: float) -> dict | str:
+    """One system's run in its own process: its results, or the last line of its error."""
+    cmd = [sys.executable, __file__, "--child", system, str(data_path), str(voxel_size)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        return r.stderr.strip().splitlines()[-1]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="runs of each system, alternating, for the ratio's median (default 3)"
+    )
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -112,30 +125,41 @@ def main() -> None:
         data_path = Path(tmp) / "frames.npz"
         record(data_path, args.frames)
         print(f"{args.frames} frames 640x480, Kinect-like depth, truncation 4 voxels, 8^3 blocks")
-        print(f"{'voxel':>6} {'system':>8} {'ms/frame':>9} {'peak MB':>8} {'blocks':>7}")
+        print(f"{'voxel':>6} {'round':>5} {'system':>8} {'ms/frame':>9} {'peak MB':>8} {'blocks':>7}")
         for vs in (0.02, 0.01):
-            results = {}
-            for system in ("semlaps", "open3d"):
-                cmd = [sys.executable, __file__, "--child", system, str(data_path), str(vs)]
-                r = subprocess.run(cmd, capture_output=True, text=True)
-                if r.returncode != 0:
-                    print(f"{vs:6.2f} {system:>8} failed: {r.stderr.strip().splitlines()[-1]}")
-                    continue
-                results[system] = json.loads(r.stdout.strip().splitlines()[-1])
-                res = results[system]
+            ratios, fuse, fuse_hinted, surface = [], [], [], []
+            for rnd in range(1, args.rounds + 1):
+                # The two systems alternate which runs first, so that neither always meets
+                # the same moment of a busy machine.
+                order = ("semlaps", "open3d") if rnd % 2 else ("open3d", "semlaps")
+                results = {}
+                for system in order:
+                    res = run_child(system, data_path, vs)
+                    if isinstance(res, str):
+                        print(f"{vs:6.2f} {rnd:5d} {system:>8} failed: {res}")
+                        continue
+                    results[system] = res
+                    print(
+                        f"{vs:6.2f} {rnd:5d} {system:>8} {median_ms(res['integrate']):9.2f} "
+                        f"{res['peak_rss_mb']:8.0f} {res['blocks']:7d}"
+                    )
+                if len(results) == 2:
+                    o3d_ms, ours_ms = (median_ms(results[k]["integrate"]) for k in ("open3d", "semlaps"))
+                    ratios.append(o3d_ms / ours_ms)
+                if s := results.get("semlaps"):
+                    fuse.append(median_ms(s["fuse"]))
+                    fuse_hinted.append(median_ms(s["fuse_hinted"]))
+                    surface.append(median_ms(s["surface"]))
+            if ratios:
                 print(
-                    f"{vs:6.2f} {system:>8} {median_ms(res['integrate']):9.2f} "
-                    f"{res['peak_rss_mb']:8.0f} {res['blocks']:7d}"
+                    f"{vs:6.2f}  semlaps is {statistics.median(ratios):.2f}x faster than Open3D CPU "
+                    f"(median of {len(ratios)} rounds: " + ", ".join(f"{r:.2f}x" for r in ratios) + ")"
                 )
-            if len(results) == 2:
-                ratio = median_ms(results["open3d"]["integrate"]) / median_ms(results["semlaps"]["integrate"])
-                print(f"{vs:6.2f}  semlaps is {ratio:.2f}x faster than Open3D CPU")
-            s = results.get("semlaps")
-            if s:
+            if fuse:
                 print(
-                    f"{vs:6.2f}  semlaps fuse 320x240x21: {median_ms(s['fuse']):.2f} ms "
-                    f"({median_ms(s['fuse_hinted']):.2f} ms in the blocks integration changed), "
-                    f"changed surface after a frame: {median_ms(s['surface']):.2f} ms"
+                    f"{vs:6.2f}  semlaps fuse 320x240x21: {statistics.median(fuse):.2f} ms "
+                    f"({statistics.median(fuse_hinted):.2f} ms in the blocks integration changed), "
+                    f"changed surface after a frame: {statistics.median(surface):.2f} ms"
                 )
 
 
