@@ -13,16 +13,20 @@ use semlaps_core::segment::incremental::IncrementalQpos;
 use semlaps_core::segment::{felzenszwalb, qpos, Graph, MergeRule, QposConfig};
 use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Scene, SceneConfig};
 
-type Update = (Vec<[i32; 3]>, Vec<[i64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>);
+type Update = (Vec<[i32; 3]>, Vec<[i64; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>);
 
-/// The QPOS inputs of every key-frame of a walk, as the pipeline computes them.
-fn key_frame_updates(frames: usize, key_every: usize) -> Vec<Update> {
+/// The QPOS inputs of every key-frame of a walk, and the time the pipeline's call
+/// (`update_from_map`: the surface of the changed blocks read from the map, then the
+/// update) took on each, in sequence: between two key-frames the map integrates the
+/// frames in between, which leaves QPOS's memory out of the caches.
+fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<f64>) {
     let scene = Scene::generate(7, &SceneConfig::default());
     let k = Intrinsics::scannet_like(320, 240);
     let poses = trajectory::walk(&scene, frames, &Default::default());
     let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+    let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
     let mut since = 0;
-    let mut out = Vec::new();
+    let (mut out, mut ms) = (Vec::new(), Vec::new());
     for (i, pose) in poses.iter().enumerate() {
         let r = render::render(&scene, &k, pose);
         let mm = sensor::apply(sensor::DepthSensor::Kinect, &r.depth, &r.incidence, 320, 1, i as u64).unwrap();
@@ -30,17 +34,19 @@ fn key_frame_updates(frames: usize, key_every: usize) -> Vec<Update> {
         map.integrate(&depth, Some(&r.color), &k, pose).unwrap();
         if i % key_every == 0 {
             let blocks = map.changed_blocks_and_neighbours(since);
-            since = map.revision();
             let s = map.surface_in(2.0, &blocks);
-            let f64s = |v: &[[f32; 3]]| v.iter().map(|x| x.map(|c| c as f64)).collect::<Vec<_>>();
-            out.push((blocks, s.voxels.clone(), f64s(&s.centers), f64s(&s.normals)));
+            let t = Instant::now();
+            q.update_from_map(&map, since, 2.0).unwrap();
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            since = map.revision();
+            out.push((blocks, s.voxels, s.centers, s.normals));
         }
     }
-    out
+    (out, ms)
 }
 
 fn bench_incremental(c: &mut Criterion) {
-    let updates = key_frame_updates(300, 10);
+    let (updates, mut in_sequence) = key_frame_updates(300, 10);
     // Replay the first half, then time each later key-frame from the state just before it.
     let half = updates.len() / 2;
     let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
@@ -52,11 +58,15 @@ fn bench_incremental(c: &mut Criterion) {
         q.update(b, v, p, n).unwrap();
     }
     let voxels: usize = updates[half..].iter().map(|u| u.1.len()).sum::<usize>() / (updates.len() - half);
+    let later = &mut in_sequence[half..];
+    later.sort_by(f64::total_cmp);
     println!(
-        "incremental: {} key-frames timed, {} surface voxels of changed blocks per key-frame, {} segments at the end",
+        "incremental: {} key-frames timed, {} surface voxels of changed blocks per key-frame, {} segments at the end; \
+         update_from_map in sequence (frames integrated in between, as in the pipeline): median {:.2} ms",
         updates.len() - half,
         voxels,
-        q.segment_count()
+        q.segment_count(),
+        later[later.len() / 2]
     );
     c.bench_function("incremental qpos per key-frame (320x240, key every 10)", |b| {
         b.iter_custom(|iters| {

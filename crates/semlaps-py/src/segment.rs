@@ -13,7 +13,7 @@ use semlaps_core::segment::{
 
 use crate::run;
 
-fn rows3<T: Copy + Into<f64> + numpy::Element>(a: &PyReadonlyArray2<'_, T>, what: &str) -> PyResult<Vec<[f64; 3]>> {
+fn rows3<T: Copy + Into<U> + numpy::Element, U>(a: &PyReadonlyArray2<'_, T>, what: &str) -> PyResult<Vec<[U; 3]>> {
     let v = a.as_array();
     if v.shape()[1] != 3 {
         return Err(PyValueError::new_err(format!("{what} must have shape (N, 3), got {:?}", v.shape())));
@@ -157,13 +157,14 @@ pub fn supervoxel_voxels<'py>(
     Ok(Array1::from_vec(labels).into_pyarray(py))
 }
 
-type VoxelInputs = (Vec<[i64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>);
+/// Voxels, and their centres and normals as `U` (f64 for the graph, f32 for incremental QPOS).
+type VoxelInputs<U> = (Vec<[i64; 3]>, Vec<[U; 3]>, Vec<[U; 3]>);
 
-fn voxel_inputs(
+fn voxel_inputs<U: From<f32>>(
     voxels: &PyReadonlyArray2<'_, i64>,
     centers: &PyReadonlyArray2<'_, f32>,
     normals: &PyReadonlyArray2<'_, f32>,
-) -> PyResult<VoxelInputs> {
+) -> PyResult<VoxelInputs<U>> {
     let vx = voxels.as_array();
     if vx.shape()[1] != 3 {
         return Err(PyValueError::new_err(format!("voxels must have shape (N, 3), got {:?}", vx.shape())));
@@ -365,7 +366,7 @@ impl IncrementalQpos {
         normals: PyReadonlyArray2<'py, f32>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let keys = crate::block_keys(&blocks)?;
-        let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
+        let (vox, c, n) = voxel_inputs::<f32>(&voxels, &centers, &normals)?;
         let inner = &mut self.inner;
         let ch = run(py, || inner.update(&keys, &vox, &c, &n))?;
         changes_dict(py, ch)

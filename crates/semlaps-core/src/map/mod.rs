@@ -24,7 +24,7 @@ use rustc_hash::FxHashMap;
 
 pub use fusion::{class_planes_to_pixels, FuseUpdate, ProbabilityImage};
 pub use integrate::Update;
-pub use surface::{Surface, SurfaceGeometry};
+pub use surface::{BlockSurface, Surface, SurfaceGeometry, SurfacePoint};
 pub use transfer::Transfer;
 
 use crate::{Error, Result};
@@ -299,20 +299,22 @@ impl VoxelMap {
     /// a change can turn voxels across a block border into (or out of) surface voxels,
     /// since the surface test and the normals read the neighbouring voxels.
     pub fn changed_blocks_and_neighbours(&self, revision: u64) -> Vec<BlockKey> {
-        let mut out: rustc_hash::FxHashSet<BlockKey> = rustc_hash::FxHashSet::default();
-        for k in self.changed_blocks(revision) {
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        let n = [k[0] + dx, k[1] + dy, k[2] + dz];
-                        if self.index.contains_key(&n) {
-                            out.insert(n);
-                        }
-                    }
+        // Marks by block slot: a set of keys cost an insertion for each of the 27.
+        let mut taken = vec![false; self.blocks.len()];
+        for (i, block) in self.blocks.iter().enumerate() {
+            if block.updated <= revision {
+                continue;
+            }
+            let k = self.keys[i];
+            taken[i] = true;
+            for d in (0..27).filter(|&d| d != 13) {
+                let n = [k[0] + d % 3 - 1, k[1] + (d / 3) % 3 - 1, k[2] + d / 9 - 1];
+                if let Some(&j) = self.index.get(&n) {
+                    taken[j as usize] = true;
                 }
             }
         }
-        let mut keys: Vec<BlockKey> = out.into_iter().collect();
+        let mut keys: Vec<BlockKey> = (0..self.blocks.len()).filter(|&i| taken[i]).map(|i| self.keys[i]).collect();
         keys.sort_unstable();
         keys
     }

@@ -38,6 +38,17 @@ pub struct SurfaceGeometry {
     pub normals: Vec<[f32; 3]>,
 }
 
+/// A surface voxel of one block: its index in the block, centre and normal.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SurfacePoint {
+    pub index: u16,
+    pub center: [f32; 3],
+    pub normal: [f32; 3],
+}
+
+/// The surface voxels of one block, in voxel index order.
+pub type BlockSurface = (super::BlockKey, Vec<SurfacePoint>);
+
 impl VoxelMap {
     /// Surface voxels with at least `min_weight`, in blocks changed after revision `since`
     /// (0 = all). Ordered by block key, then voxel index: deterministic.
@@ -74,6 +85,25 @@ impl VoxelMap {
             all.centers.extend(p.centers);
             all.normals.extend(p.normals);
         })
+    }
+
+    /// `surface_geometry_in` block by block: every allocated block among `blocks`, in key
+    /// order, with its surface voxels (none, for a block without any). What incremental
+    /// over-segmentation reads: its elements live per block too, so nothing is flattened
+    /// and sorted back into blocks.
+    pub fn block_surfaces_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Vec<BlockSurface> {
+        self.allocated_in_key_order(blocks)
+            .par_iter()
+            .map(|&bi| {
+                // The candidates bound the count: one allocation per block.
+                let bound = self.blocks[bi].near_surface.iter().map(|w| w.count_ones() as usize).sum();
+                let mut points = Vec::with_capacity(bound);
+                self.scan_block(bi, min_weight, |i, v, n| {
+                    points.push(SurfacePoint { index: i as u16, center: self.voxel_center(v), normal: n })
+                });
+                (self.keys[bi], points)
+            })
+            .collect()
     }
 
     /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi`, in
@@ -218,4 +248,57 @@ fn gradient(nb: &[Option<f32>; 6], t: f32) -> Option<[f32; 3]> {
     }
     let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
     (n > 1e-6).then(|| [g[0] / n, g[1] / n, g[2] / n])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Intrinsics;
+    use crate::map::MapConfig;
+    use nalgebra::Isometry3;
+
+    /// A wall 1 m in front of the camera, seen from the origin and then from 0.3 m to the side.
+    fn two_views() -> (VoxelMap, u64) {
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let depth: Vec<f32> = (0..80 * 60).map(|i| 1.0 + 0.003 * (i % 80) as f32).collect();
+        map.integrate(&depth, None, &k, &Isometry3::identity()).unwrap();
+        let before = map.revision();
+        map.integrate(&depth, None, &k, &Isometry3::translation(0.3, 0.0, 0.0)).unwrap();
+        (map, before)
+    }
+
+    #[test]
+    fn changed_blocks_and_neighbours_are_the_allocated_blocks_next_to_a_change() {
+        let (map, before) = two_views();
+        let changed = map.changed_blocks(before);
+        let mut want: Vec<super::super::BlockKey> = map
+            .keys
+            .iter()
+            .copied()
+            .filter(|k| changed.iter().any(|c| (0..3).all(|a| (k[a] - c[a]).abs() <= 1)))
+            .collect();
+        want.sort_unstable();
+        let got = map.changed_blocks_and_neighbours(before);
+        assert!(got.len() > changed.len() && changed.len() < map.block_count(), "{} {}", got.len(), changed.len());
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn block_surfaces_are_the_surface_block_by_block() {
+        let (map, before) = two_views();
+        let blocks = map.changed_blocks_and_neighbours(before);
+        let flat = map.surface_geometry_in(1.0, &blocks);
+        let per_block = map.block_surfaces_in(1.0, &blocks);
+        assert_eq!(per_block.iter().map(|b| b.0).collect::<Vec<_>>(), blocks);
+        let mut row = 0;
+        for (key, points) in &per_block {
+            for p in points {
+                assert_eq!(VoxelMap::voxel_at(*key, p.index as usize), flat.voxels[row]);
+                assert_eq!((p.center, p.normal), (flat.centers[row], flat.normals[row]));
+                row += 1;
+            }
+        }
+        assert!(row > 500 && row == flat.voxels.len(), "{row}");
+    }
 }

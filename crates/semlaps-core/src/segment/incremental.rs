@@ -26,7 +26,7 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{prefetch_lines, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::map::{prefetch_lines, BlockSurface, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -37,13 +37,31 @@ const NORMAL_TOLERANCE_COS: f64 = 0.9994;
 const NONE: u32 = u32::MAX;
 const EMPTY_SLOT: u16 = u16::MAX;
 
+/// A surface voxel. Centres and normals are kept as the map gives them (f32: half the
+/// memory the elements of a room take, which the key-frame updates stream through) and
+/// widened to f64 wherever they are summed or compared, so nothing is lost.
 #[derive(Clone, Copy, Debug)]
 struct Element {
     /// Index of the voxel in its block.
     local: u16,
     segment: u32,
-    pos: [f64; 3],
-    normal: [f64; 3],
+    pos: [f32; 3],
+    normal: [f32; 3],
+}
+
+impl Element {
+    fn pos(&self) -> [f64; 3] {
+        wide(&self.pos)
+    }
+
+    fn normal(&self) -> [f64; 3] {
+        wide(&self.normal)
+    }
+}
+
+#[inline]
+fn wide(v: &[f32; 3]) -> [f64; 3] {
+    v.map(|x| x as f64)
 }
 
 /// The surface elements of one map block.
@@ -88,7 +106,7 @@ impl BlockElements {
         self.segment[local as usize] = id;
         let e = self.get_mut(local).expect("an element");
         e.segment = id;
-        (e.pos, e.normal)
+        (e.pos(), e.normal())
     }
 
     /// Moves all elements of segment `from` to segment `to`.
@@ -121,17 +139,11 @@ impl BlockElements {
         VoxelMap::voxel_at(self.key, local as usize)
     }
 
-    /// Brings the block's elements up to `list`, all of its surface voxels now as (voxel,
-    /// row of `centers` and `normals`), sorted by voxel: elements not listed left the surface,
-    /// those whose normal turned take the new one (and a new centre, if it moved). Returns
-    /// what that does to the sums of each segment involved, and the listed voxels that are
-    /// not elements yet.
-    fn apply_surface(
-        &mut self,
-        list: &[(u16, u32)],
-        centers: &[[f64; 3]],
-        normals: &[[f64; 3]],
-    ) -> (Vec<SegmentDelta>, NewVoxels) {
+    /// Brings the block's elements up to `list`, all of its surface voxels now, in voxel
+    /// order: elements not listed left the surface, those whose normal turned take the new
+    /// one (and a new centre, if it moved). Returns what that does to the sums of each
+    /// segment involved, and the listed voxels that are not elements yet.
+    fn apply_surface(&mut self, list: &[SurfacePoint]) -> (Vec<SegmentDelta>, Vec<SurfacePoint>) {
         // The reads below, in voxel order, are scattered over the block's elements (kept
         // in insertion order): all of them are requested first.
         prefetch_lines(&self.slot);
@@ -148,27 +160,29 @@ impl BlockElements {
         }
         let mut listed = [0u64; BLOCK_VOXELS / 64];
         let mut new = Vec::new();
-        for &(local, i) in list {
+        for point in list {
+            let local = point.index;
             listed[local as usize / 64] |= 1 << (local % 64);
             let Some(e) = self.get_mut(local) else {
-                new.push((local, i));
+                new.push(*point);
                 continue;
             };
             // Every integration nudges the normals of all voxels in view; below the
             // tolerance the element (and so its segment) is left as it was.
-            let (c, n) = (&centers[i as usize], &normals[i as usize]);
-            let cos = n[0] * e.normal[0] + n[1] * e.normal[1] + n[2] * e.normal[2];
+            let (c, n) = (&point.center, &point.normal);
+            let (wn, en) = (wide(n), e.normal());
+            let cos = wn[0] * en[0] + wn[1] * en[1] + wn[2] * en[2];
             if *c == e.pos && cos >= NORMAL_TOLERANCE_COS {
                 continue;
             }
             let d = delta(&mut deltas, e.segment);
             if *c == e.pos {
-                for ((acc, to), from) in d.turned.iter_mut().zip(n).zip(e.normal) {
+                for ((acc, to), from) in d.turned.iter_mut().zip(wn).zip(en) {
                     *acc += to - from;
                 }
             } else {
-                d.removed.add(&e.pos, &e.normal);
-                d.added.add(c, n);
+                d.removed.add(&e.pos(), &en);
+                d.added.add(&wide(c), &wn);
             }
             (e.pos, e.normal) = (*c, *n);
         }
@@ -177,7 +191,7 @@ impl BlockElements {
         while k < self.items.len() {
             let e = self.items[k];
             if listed[e.local as usize / 64] & (1 << (e.local % 64)) == 0 {
-                delta(&mut deltas, e.segment).removed.add(&e.pos, &e.normal);
+                delta(&mut deltas, e.segment).removed.add(&e.pos(), &e.normal());
                 self.remove(e.local); // the last element takes its place
             } else {
                 k += 1;
@@ -197,9 +211,6 @@ struct SegmentDelta {
     added: SegmentStats,
     turned: [f64; 3],
 }
-
-/// Voxels of a block that are not elements yet: (voxel in the block, input row).
-type NewVoxels = Vec<(u16, u32)>;
 
 /// A segment: its running sums, and how many of its elements each block holds.
 #[derive(Clone, Debug, Default)]
@@ -233,6 +244,10 @@ impl Segment {
 
 /// The block slots of the 27 blocks around one block (NO_BLOCK where there is none).
 type Window = [u32; 27];
+
+/// The segment arrays of a block's window (see `IncrementalQpos::window_segments`).
+type Window32<'a> = [&'a [u32; BLOCK_VOXELS]; 32];
+const _: () = assert!(BLOCK_VOXELS.is_power_of_two());
 
 /// The segments an update touched, each with its statistics from before the update first
 /// touched it.
@@ -376,6 +391,26 @@ fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
     }
 }
 
+/// The positions of `voxels` (distinct) in ascending (x, y, z) order. Sorted as one
+/// integer per voxel where the coordinates allow (within 2^20 voxels of the origin, 20 km
+/// at 2 cm): sorting the coordinate triples was a tenth of an update.
+fn in_voxel_order(voxels: &[Voxel]) -> Vec<usize> {
+    const HALF: i64 = 1 << 20;
+    let packed = |v: &Voxel| {
+        let [x, y, z] = v.map(|c| (c + HALF) as u64);
+        (x << 42) | (y << 21) | z
+    };
+    if voxels.iter().flatten().all(|c| (-HALF..HALF).contains(c)) {
+        let mut keyed: Vec<(u64, u32)> = voxels.iter().enumerate().map(|(k, v)| (packed(v), k as u32)).collect();
+        keyed.sort_unstable();
+        keyed.into_iter().map(|(_, k)| k as usize).collect()
+    } else {
+        let mut order: Vec<usize> = (0..voxels.len()).collect();
+        order.sort_unstable_by_key(|&k| voxels[k]);
+        order
+    }
+}
+
 /// Slot of the empty block that stands for every block not (yet) holding elements, so
 /// neighbour lookups need no branch.
 const NO_BLOCK: u32 = 0;
@@ -471,30 +506,44 @@ impl IncrementalQpos {
     fn neighbour_ids(&self, b: u32, local: u16) -> [u32; 26] {
         let blk = &self.blocks[b as usize];
         let l = local as usize;
+        let mut out = [NONE; 26];
         if INSIDE_BLOCK[l] {
             // All 26 neighbours are in this block: fixed index offsets.
-            INNER_OFFSETS.map(|d| blk.segment[(l as isize + d) as usize])
+            for (o, d) in out.iter_mut().zip(INNER_OFFSETS) {
+                *o = blk.segment[(l as isize + d) as usize];
+            }
         } else {
-            NEIGHBOURS[l].map(|n| self.blocks[blk.window[(n >> 16) as usize] as usize].segment[(n & 0xffff) as usize])
+            for (o, &n) in out.iter_mut().zip(&NEIGHBOURS[l]) {
+                *o = self.blocks[blk.window[(n >> 16) as usize] as usize].segment[n as usize & (BLOCK_VOXELS - 1)];
+            }
         }
+        out
     }
 
     /// The segment arrays of the 27 blocks around block `b` (its window), for many
-    /// lookups in one block.
-    fn window_segments(&self, b: u32) -> [&[u32; BLOCK_VOXELS]; 27] {
+    /// lookups in one block; padded to 32 so that a 5-bit index needs no bounds check.
+    fn window_segments(&self, b: u32) -> Window32<'_> {
         let blk = &self.blocks[b as usize];
-        std::array::from_fn(|w| &self.blocks[blk.window[w] as usize].segment)
+        let empty = &self.blocks[NO_BLOCK as usize].segment;
+        std::array::from_fn(|w| blk.window.get(w).map_or(empty, |&n| &self.blocks[n as usize].segment))
     }
 
     /// `neighbour_ids` through a block's `window_segments`.
     #[inline]
-    fn neighbour_ids_in(window: &[&[u32; BLOCK_VOXELS]; 27], local: u16) -> [u32; 26] {
+    fn neighbour_ids_in(window: &Window32<'_>, local: u16) -> [u32; 26] {
         let l = local as usize;
+        let mut out = [NONE; 26];
         if INSIDE_BLOCK[l] {
-            INNER_OFFSETS.map(|d| window[13][(l as isize + d) as usize])
+            for (o, d) in out.iter_mut().zip(INNER_OFFSETS) {
+                *o = window[13][(l as isize + d) as usize];
+            }
         } else {
-            NEIGHBOURS[l].map(|n| window[(n >> 16) as usize][(n & 0xffff) as usize])
+            // Masked indices: the window has 32 entries and a block BLOCK_VOXELS (512).
+            for (o, &n) in out.iter_mut().zip(&NEIGHBOURS[l]) {
+                *o = window[(n >> 16) as usize & 31][n as usize & (BLOCK_VOXELS - 1)];
+            }
         }
+        out
     }
 
     /// The segments other than `exclude` of the elements among the 26 neighbours of voxel
@@ -564,10 +613,10 @@ impl IncrementalQpos {
     }
 
     /// Adds element (block `b`, voxel `local`) to segment `id`.
-    fn add_element(&mut self, b: u32, local: u16, pos: [f64; 3], normal: [f64; 3], id: u32) {
+    fn add_element(&mut self, b: u32, local: u16, pos: [f32; 3], normal: [f32; 3], id: u32) {
         self.blocks[b as usize].insert(Element { local, segment: id, pos, normal });
         let seg = &mut self.segments[id as usize];
-        seg.stats.add(&pos, &normal);
+        seg.stats.add(&wide(&pos), &wide(&normal));
         seg.count_in(b, 1);
         self.elements += 1;
     }
@@ -580,9 +629,9 @@ impl IncrementalQpos {
             return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
         }
         let blocks = map.changed_blocks_and_neighbours(since);
-        let s = map.surface_geometry_in(min_weight, &blocks);
-        let f64s = |v: &[[f32; 3]]| v.iter().map(|x| x.map(|c| c as f64)).collect::<Vec<_>>();
-        self.update(&blocks, &s.voxels, &f64s(&s.centers), &f64s(&s.normals))
+        // Every block listed is allocated in the map, so each comes back, and the map's
+        // surface is valid input (finite, in voxel order, each voxel once).
+        self.apply(&map.block_surfaces_in(min_weight, &blocks))
     }
 
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
@@ -591,8 +640,8 @@ impl IncrementalQpos {
         &mut self,
         blocks: &[BlockKey],
         voxels: &[Voxel],
-        centers: &[[f64; 3]],
-        normals: &[[f64; 3]],
+        centers: &[[f32; 3]],
+        normals: &[[f32; 3]],
     ) -> Result<SegmentChanges> {
         if centers.len() != voxels.len() || normals.len() != voxels.len() {
             return Err(Error::invalid("voxels, centers and normals must have one row per voxel"));
@@ -602,7 +651,7 @@ impl IncrementalQpos {
         sorted_blocks.sort_unstable();
         sorted_blocks.dedup();
         let position: FxHashMap<BlockKey, usize> = sorted_blocks.iter().enumerate().map(|(i, b)| (*b, i)).collect();
-        let mut incoming: Vec<Vec<(u16, u32)>> = vec![Vec::new(); sorted_blocks.len()];
+        let mut incoming: Vec<BlockSurface> = sorted_blocks.iter().map(|&key| (key, Vec::new())).collect();
         let mut last: Option<(BlockKey, usize)> = None; // surfaces come block by block
         for (i, v) in voxels.iter().enumerate() {
             let (key, local) = split(v);
@@ -619,15 +668,23 @@ impl IncrementalQpos {
             if centers[i].iter().chain(&normals[i]).any(|x| !x.is_finite()) {
                 return Err(Error::invalid(format!("voxel {v:?} has a non-finite centre or normal")));
             }
-            incoming[p].push((local, i as u32));
+            incoming[p].1.push(SurfacePoint { index: local, center: centers[i], normal: normals[i] });
         }
-        for list in &mut incoming {
-            list.sort_unstable();
-            if let Some(w) = list.windows(2).find(|w| w[0].0 == w[1].0) {
-                return Err(Error::invalid(format!("voxel {:?} is listed twice", voxels[w[0].1 as usize])));
+        for (key, list) in &mut incoming {
+            list.sort_by_key(|point| point.index);
+            if let Some(w) = list.windows(2).find(|w| w[0].index == w[1].index) {
+                return Err(Error::invalid(format!(
+                    "voxel {:?} is listed twice",
+                    VoxelMap::voxel_at(*key, w[0].index as usize)
+                )));
             }
         }
+        self.apply(&incoming)
+    }
 
+    /// `update` with its input checked and by block: every changed block (ascending keys,
+    /// each once) with all of its surface voxels now, in voxel order.
+    fn apply(&mut self, incoming: &[BlockSurface]) -> Result<SegmentChanges> {
         // Statistics of every segment as it was before this update first touched it.
         let mut before = Touched::default();
         let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
@@ -636,13 +693,13 @@ impl IncrementalQpos {
         //    voxels. Every changed block updates its own elements, in parallel, and sums
         //    what that does to each of its segments; the sums are then applied to the
         //    segments one block after the other.
-        for (key, list) in sorted_blocks.iter().zip(&incoming) {
+        for (key, list) in incoming {
             if !list.is_empty() && !self.block_index.contains_key(key) {
                 self.block_slot(*key); // a block with its first elements
             }
         }
         let mut at: FxHashMap<u32, usize> = FxHashMap::default();
-        for (p, key) in sorted_blocks.iter().enumerate() {
+        for (p, (key, _)) in incoming.iter().enumerate() {
             if let Some(&b) = self.block_index.get(key) {
                 at.insert(b, p);
             }
@@ -654,14 +711,16 @@ impl IncrementalQpos {
             .filter_map(|(b, blk)| at.get(&(b as u32)).map(|&p| (b as u32, p, blk)))
             .collect();
         work.sort_unstable_by_key(|w| w.1);
-        let results: Vec<(u32, Vec<SegmentDelta>, NewVoxels)> = work
+        let results: Vec<(u32, Vec<SegmentDelta>, Vec<SurfacePoint>)> = work
             .into_par_iter()
             .map(|(b, p, blk)| {
-                let (deltas, new) = blk.apply_surface(&incoming[p], centers, normals);
+                let (deltas, new) = blk.apply_surface(&incoming[p].1);
                 (b, deltas, new)
             })
             .collect();
+        // The new voxels: (block, voxel in it, row of `centers` and `normals`).
         let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
+        let (mut centers, mut normals) = (Vec::new(), Vec::new());
         for (b, deltas, new) in results {
             for d in deltas {
                 touch(&mut before, &self.segments, d.segment);
@@ -675,24 +734,27 @@ impl IncrementalQpos {
                     self.elements = (self.elements as i64 + net as i64) as usize;
                 }
             }
-            fresh.extend(new.into_iter().map(|(local, i)| (b, local, i)));
+            for point in new {
+                fresh.push((b, point.index, centers.len() as u32));
+                centers.push(point.center);
+                normals.push(point.normal);
+            }
         }
 
         // New voxels are taken in global (x, y, z) order: growing segments sweep across
         // block borders. Block by block grew blocky segments (OSE 1.7 -> 2.7 % on the
         // qpos bench).
-        let mut fresh: Vec<(Voxel, u32, u16, u32)> =
-            fresh.into_iter().map(|(b, l, i)| (self.blocks[b as usize].voxel(l), b, l, i)).collect();
-        fresh.sort_unstable(); // (the voxels are distinct)
+        let voxels: Vec<Voxel> = fresh.iter().map(|&(b, l, _)| self.blocks[b as usize].voxel(l)).collect();
+        let fresh: Vec<(u32, u16, u32)> = in_voxel_order(&voxels).into_iter().map(|k| fresh[k]).collect();
 
         // 2. New voxels join a bordering segment when cheap enough. Cost models are kept
         //    until their segment grows.
         let mut rest: Vec<(u32, u16, u32)> = Vec::new();
         let mut candidates = Vec::new();
         let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
-        for (_, b, local, i) in fresh {
+        for (b, local, i) in fresh {
             self.neighbour_segments(b, local, NONE, &mut candidates);
-            let (c, n) = (&centers[i as usize], &normals[i as usize]);
+            let (c, n) = (wide(&centers[i as usize]), wide(&normals[i as usize]));
             let mut best: Option<(f64, u32)> = None;
             for &id in &candidates {
                 let st = &self.segments[id as usize].stats;
@@ -700,7 +762,7 @@ impl IncrementalQpos {
                     continue;
                 }
                 let model = models[id as usize].get_or_insert_with(|| st.cost_model(self.cfg.eps, self.cfg.nu));
-                let cost = model.cost(c, n);
+                let cost = model.cost(&c, &n);
                 if cost <= self.gate && best.is_none_or(|(bc, _)| cost < bc) {
                     best = Some((cost, id));
                 }
@@ -709,7 +771,7 @@ impl IncrementalQpos {
                 Some((_, id)) => {
                     touch(&mut before, &self.segments, id);
                     models[id as usize] = None;
-                    self.add_element(b, local, *c, *n, id);
+                    self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
                 None => rest.push((b, local, i)),
             }
@@ -721,8 +783,8 @@ impl IncrementalQpos {
         let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         if !rest.is_empty() {
             let graph = Graph::from_pairs(
-                rest.iter().map(|r| centers[r.2 as usize]).collect(),
-                &rest.iter().map(|r| normals[r.2 as usize]).collect::<Vec<_>>(),
+                rest.iter().map(|r| wide(&centers[r.2 as usize])).collect(),
+                &rest.iter().map(|r| wide(&normals[r.2 as usize])).collect::<Vec<_>>(),
                 self.pairs_among(&rest),
             )?;
             let groups = merge_by_size(&graph, &graph.sorted_edges(), &self.cfg);
@@ -745,7 +807,7 @@ impl IncrementalQpos {
                             let st = &self.segments[id as usize].stats;
                             let model =
                                 models[id as usize].get_or_insert_with(|| st.cost_model(self.cfg.eps, self.cfg.nu));
-                            let c = model.cost(&centers[i as usize], &normals[i as usize]);
+                            let c = model.cost(&wide(&centers[i as usize]), &wide(&normals[i as usize]));
                             if best.is_none_or(|(bc, bid)| c < bc || (c == bc && id < bid)) {
                                 best = Some((c, id));
                             }
@@ -856,10 +918,11 @@ impl IncrementalQpos {
                             continue; // interior element
                         }
                         let own = models[id as usize].expect("cleaned segment exists");
-                        let mut best = (own.cost(&e.pos, &e.normal), id);
+                        let (p, n) = (e.pos(), e.normal());
+                        let mut best = (own.cost(&p, &n), id);
                         for &other in &bordering {
                             let m = models[other as usize].expect("element's segment exists");
-                            let c = m.cost(&e.pos, &e.normal);
+                            let c = m.cost(&p, &n);
                             if c < best.0 {
                                 best = (c, other);
                             }
@@ -921,9 +984,9 @@ impl IncrementalQpos {
 mod tests {
     use super::*;
 
-    fn plane(xs: std::ops::Range<i64>) -> (Vec<Voxel>, Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    fn plane(xs: std::ops::Range<i64>) -> (Vec<Voxel>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
         let vox: Vec<Voxel> = xs.flat_map(|x| (0..16i64).map(move |y| [x, y, 0])).collect();
-        let c = vox.iter().map(|v| [v[0] as f64 * 0.02, v[1] as f64 * 0.02, 0.0]).collect();
+        let c = vox.iter().map(|v| [v[0] as f32 * 0.02, v[1] as f32 * 0.02, 0.0]).collect();
         let n = vec![[0.0, 0.0, 1.0]; vox.len()];
         (vox, c, n)
     }
@@ -957,7 +1020,7 @@ mod tests {
         let mut fresh: FxHashMap<u32, SegmentStats> = FxHashMap::default();
         let at: FxHashMap<Voxel, usize> = v2.iter().enumerate().map(|(i, v)| (*v, i)).collect();
         for (v, id) in q.assignments(true) {
-            fresh.entry(id).or_default().add(&c2[at[&v]], &n2[at[&v]]);
+            fresh.entry(id).or_default().add(&wide(&c2[at[&v]]), &wide(&n2[at[&v]]));
         }
         assert_eq!(fresh.len(), q.segment_count());
         for (id, st) in &fresh {
@@ -977,7 +1040,7 @@ mod storage_tests {
     use std::collections::{BTreeSet, HashMap};
 
     /// Everything the per-block storage keeps, checked against a plain recomputation.
-    fn check(q: &IncrementalQpos, truth: &HashMap<Voxel, ([f64; 3], [f64; 3])>) {
+    fn check(q: &IncrementalQpos, truth: &HashMap<Voxel, ([f32; 3], [f32; 3])>) {
         let assigned: HashMap<Voxel, u32> = q.assignments(true).into_iter().collect();
         assert_eq!(assigned.len(), truth.len());
         assert_eq!(q.element_count(), truth.len());
@@ -1001,7 +1064,7 @@ mod storage_tests {
                         assert_eq!(assigned[&v], e.segment);
                         assert_eq!(truth[&v], (e.pos, e.normal));
                         *counts.entry((e.segment, b as u32)).or_default() += 1;
-                        fresh.entry(e.segment).or_default().add(&e.pos, &e.normal);
+                        fresh.entry(e.segment).or_default().add(&e.pos(), &e.normal());
                     }
                     None => assert_eq!(blk.segment[local as usize], NONE),
                 }
@@ -1040,7 +1103,7 @@ mod storage_tests {
         // little differently each update: voxels leave, arrive, turn and move.
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
         let mut q = IncrementalQpos::new(QposConfig { expected_size: 20.0, ..Default::default() }, 9.0).unwrap();
-        let mut truth: HashMap<Voxel, ([f64; 3], [f64; 3])> = HashMap::new();
+        let mut truth: HashMap<Voxel, ([f32; 3], [f32; 3])> = HashMap::new();
         for step in 0..12 {
             let (x0, x1) = (-20 + step, 4 + 2 * step);
             let mut voxels = Vec::new();
@@ -1049,11 +1112,11 @@ mod storage_tests {
                 for y in -12..12i64 {
                     let z = ((x as f64 * 0.3).sin() * 3.0 + rng.random_range(-0.6..0.6)).round() as i64;
                     let v = [x, y, z];
-                    let t = rng.random_range(-0.2..0.2f64);
+                    let t = rng.random_range(-0.2..0.2f32);
                     let n = [t.sin(), 0.0, t.cos()];
                     // Some centres move a little between updates (off the voxel centre and back).
                     let nudge = if rng.random_bool(0.1) { 0.003 } else { 0.0 };
-                    let p = [x as f64 * 0.02 + nudge, y as f64 * 0.02, z as f64 * 0.02];
+                    let p = [x as f32 * 0.02 + nudge, y as f32 * 0.02, z as f32 * 0.02];
                     if now.insert(v, (p, n)).is_none() {
                         voxels.push(v);
                     }
@@ -1062,12 +1125,13 @@ mod storage_tests {
             let mut blocks: BTreeSet<BlockKey> = now.keys().chain(truth.keys()).map(|v| split(v).0).collect();
             blocks.insert([40, 40, 40]); // a changed block with nothing in it
             let blocks: Vec<BlockKey> = blocks.into_iter().collect();
-            let c: Vec<[f64; 3]> = voxels.iter().map(|v| now[v].0).collect();
-            let n: Vec<[f64; 3]> = voxels.iter().map(|v| now[v].1).collect();
+            let c: Vec<[f32; 3]> = voxels.iter().map(|v| now[v].0).collect();
+            let n: Vec<[f32; 3]> = voxels.iter().map(|v| now[v].1).collect();
             q.update(&blocks, &voxels, &c, &n).unwrap();
             // Elements whose normal turned by less than the tolerance keep their old one.
             for (v, (p, nn)) in &now {
                 let keep = truth.get(v).filter(|(op, on)| {
+                    let (on, nn) = (wide(on), wide(nn));
                     op == p && on[0] * nn[0] + on[1] * nn[1] + on[2] * nn[2] >= NORMAL_TOLERANCE_COS
                 });
                 if keep.is_none() {
@@ -1111,7 +1175,7 @@ mod storage_tests {
         let old: Vec<Voxel> = (0..400).map(|_| [0, 1, 2].map(|_| rng.random_range(-10..10i64))).collect();
         let old: Vec<Voxel> = old.into_iter().filter(|v| taken.insert(*v)).collect();
         let blocks: Vec<BlockKey> = old.iter().map(|v| split(v).0).collect::<BTreeSet<_>>().into_iter().collect();
-        let c: Vec<[f64; 3]> = old.iter().map(|v| v.map(|x| x as f64 * 0.02)).collect();
+        let c: Vec<[f32; 3]> = old.iter().map(|v| v.map(|x| x as f32 * 0.02)).collect();
         q.update(&blocks, &old, &c, &vec![[0.0, 0.0, 1.0]; old.len()]).unwrap();
         let new: Vec<Voxel> = (0..600).map(|_| [0, 1, 2].map(|_| rng.random_range(-12..12i64))).collect();
         let new: Vec<Voxel> = new.into_iter().filter(|v| taken.insert(*v)).collect();

@@ -245,7 +245,7 @@ mod tests {
         let s = map.surface_in(1.0, &blocks);
         let pos: Vec<[f64; 3]> = s.centers.iter().map(|c| c.map(|x| x as f64)).collect();
         let nrm: Vec<[f64; 3]> = s.normals.iter().map(|n| n.map(|x| x as f64)).collect();
-        qpos.update(&blocks, &s.voxels, &pos, &nrm).unwrap();
+        qpos.update(&blocks, &s.voxels, &s.centers, &s.normals).unwrap();
         let (ids, live) = qpos.table(&map, 4).unwrap();
         assert_eq!(ids.len(), qpos.segment_count());
 
