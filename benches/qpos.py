@@ -1,6 +1,7 @@
 """Over-segmentation bench: batch QPOS (both merge rules), Felzenszwalb and supervoxels on a synthetic
 room mesh of about 100k vertices and on a Kinect-noise voxel map, with their quality
-(USE, OSE) against the instance ground truth, and incremental QPOS per key-frame.
+(USE, OSE) against the instance ground truth, and incremental QPOS per key-frame as the
+pipeline calls it (`update_map`: reading the changed surface from the map included).
 
     python benches/qpos.py            (after `maturin develop --release`)
 """
@@ -56,10 +57,9 @@ def main() -> None:
         fr = seq[i]
         rev = vmap.revision
         vmap.integrate(fr.depth, fr.intrinsics, fr.pose, fr.color)
-        blocks = vmap.changed_blocks(rev, neighbours=True)
-        s = vmap.surface(min_weight=2.0, blocks=blocks)
+        # The pipeline's call: the changed surface read from the map, then the update.
         t = time.perf_counter()
-        inc.update(blocks, s["voxels"], s["centers"], s["normals"])
+        inc.update_map(vmap, rev, min_weight=2.0)
         per_frame.append(time.perf_counter() - t)
     s = vmap.surface(min_weight=2.0)
     mesh = seq.scene.gt_mesh()
@@ -80,7 +80,7 @@ def main() -> None:
     vox, seg = inc.assignments()
     order = np.lexsort(s["voxels"].T[::-1])
     row(
-        "QPOS incremental (median per frame)",
+        "QPOS incremental (update_map)",
         statistics.median(per_frame) * 1000.0,
         _core.segmentation_metrics(seg, truth[order], classes[order]),
     )
