@@ -24,7 +24,7 @@ use rustc_hash::FxHashMap;
 
 pub use fusion::{class_planes_to_pixels, FuseUpdate, ProbabilityImage};
 pub use integrate::Update;
-pub use surface::{BlockSurface, Surface, SurfaceGeometry, SurfacePoint};
+pub use surface::{BlockSurface, Surface, SurfacePoint};
 pub use transfer::Transfer;
 
 use crate::{Error, Result};

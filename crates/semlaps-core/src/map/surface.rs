@@ -30,14 +30,6 @@ pub struct Surface {
     pub observations: Vec<u32>,
 }
 
-/// The geometry of surface voxels (see `Surface`).
-#[derive(Clone, Debug, Default)]
-pub struct SurfaceGeometry {
-    pub voxels: Vec<[i64; 3]>,
-    pub centers: Vec<[f32; 3]>,
-    pub normals: Vec<[f32; 3]>,
-}
-
 /// A surface voxel of one block: its index in the block, centre and normal.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SurfacePoint {
@@ -71,26 +63,10 @@ impl VoxelMap {
         order
     }
 
-    /// Only the voxels, centres and normals of `surface_in`: what over-segmentation needs.
-    pub fn surface_geometry_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> SurfaceGeometry {
-        let scan = |bi: usize, out: &mut SurfaceGeometry| {
-            self.scan_block(bi, min_weight, |_, v, n| {
-                out.voxels.push(v);
-                out.centers.push(self.voxel_center(v));
-                out.normals.push(n);
-            })
-        };
-        gather(&self.allocated_in_key_order(blocks), scan, |all, p| {
-            all.voxels.extend(p.voxels);
-            all.centers.extend(p.centers);
-            all.normals.extend(p.normals);
-        })
-    }
-
-    /// `surface_geometry_in` block by block: every allocated block among `blocks`, in key
-    /// order, with its surface voxels (none, for a block without any). What incremental
-    /// over-segmentation reads: its elements live per block too, so nothing is flattened
-    /// and sorted back into blocks.
+    /// The geometry of `surface_in`, block by block: every allocated block among `blocks`,
+    /// in key order, with its surface voxels (none, for a block without any). What
+    /// incremental over-segmentation reads: its elements live per block too, so nothing is
+    /// flattened and sorted back into blocks.
     pub fn block_surfaces_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Vec<BlockSurface> {
         self.allocated_in_key_order(blocks)
             .par_iter()
@@ -288,7 +264,7 @@ mod tests {
     fn block_surfaces_are_the_surface_block_by_block() {
         let (map, before) = two_views();
         let blocks = map.changed_blocks_and_neighbours(before);
-        let flat = map.surface_geometry_in(1.0, &blocks);
+        let flat = map.surface_in(1.0, &blocks);
         let per_block = map.block_surfaces_in(1.0, &blocks);
         assert_eq!(per_block.iter().map(|b| b.0).collect::<Vec<_>>(), blocks);
         let mut row = 0;
