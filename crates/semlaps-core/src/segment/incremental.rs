@@ -1144,6 +1144,26 @@ mod storage_tests {
     }
 
     #[test]
+    fn voxel_order_is_the_order_of_the_coordinates() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        for far in [false, true] {
+            // Negative and positive coordinates, and (second case) some beyond the packed range.
+            let span = if far { 1i64 << 30 } else { 1 << 19 };
+            let mut voxels: BTreeSet<Voxel> = BTreeSet::new();
+            while voxels.len() < 3000 {
+                let near = [0; 3].map(|_| rng.random_range(-40..40i64));
+                voxels.insert(if rng.random_bool(0.1) { [0; 3].map(|_| rng.random_range(-span..span)) } else { near });
+            }
+            let mut voxels: Vec<Voxel> = voxels.into_iter().collect();
+            let sorted = voxels.clone();
+            voxels.reverse();
+            voxels.swap(0, 1500);
+            let order = in_voxel_order(&voxels);
+            assert_eq!(order.iter().map(|&k| voxels[k]).collect::<Vec<_>>(), sorted, "far: {far}");
+        }
+    }
+
+    #[test]
     fn distinct_segments_are_the_other_ids_ascending_once() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
         let mut out = Vec::new();
