@@ -72,12 +72,50 @@ pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32
     Ok((interleaved, labels))
 }
 
-/// Multiplies `obs` (floored) into `prior` and renormalises. Written as lanes of eight
-/// partial sums and a reciprocal so that it vectorises: a float sum in one accumulator
-/// is a chain of dependent adds that the compiler must not reorder.
+/// Partial sums in `bayes_update`: a float sum in one accumulator is a chain of
+/// dependent adds that the compiler must not reorder, so it would not vectorise.
+const LANES: usize = 8;
+
+/// Multiplies `obs` (floored) into `prior` and renormalises. The ScanNet class count
+/// takes a copy compiled for its length: unrolled, without bounds checks or remainder
+/// loops, it runs a third of the instructions of the general loop. Both sum in the same
+/// order, so they give the same bits.
 #[inline]
 fn bayes_update(prior: &mut [f32], obs: &[f32]) {
-    const LANES: usize = 8;
+    const SCANNET_CLASSES: usize = 21;
+    match (<&mut [f32; SCANNET_CLASSES]>::try_from(&mut *prior), obs.first_chunk::<SCANNET_CLASSES>()) {
+        (Ok(prior), Some(obs)) => bayes_update_fixed(prior, obs),
+        _ => bayes_update_any(prior, obs),
+    }
+}
+
+// Indexed loops: with the length known they unroll into whole vectors; the iterator
+// form (split, chunks, zip) compiled to 15 % more instructions per fused frame.
+#[allow(clippy::needless_range_loop)]
+#[inline]
+fn bayes_update_fixed<const N: usize>(prior: &mut [f32; N], obs: &[f32; N]) {
+    // Whole runs of LANES go to their lane, the rest to lane 0, as in `bayes_update_any`.
+    let whole = N / LANES * LANES;
+    let mut acc = [0f32; LANES];
+    for run in 0..N / LANES {
+        for j in 0..LANES {
+            let i = run * LANES + j;
+            prior[i] *= obs[i].max(INPUT_FLOOR);
+            acc[j] += prior[i];
+        }
+    }
+    for i in whole..N {
+        prior[i] *= obs[i].max(INPUT_FLOOR);
+        acc[0] += prior[i];
+    }
+    let inv = 1.0 / acc.iter().sum::<f32>();
+    for p in prior.iter_mut() {
+        *p = (*p * inv).max(STATE_FLOOR);
+    }
+}
+
+#[inline]
+fn bayes_update_any(prior: &mut [f32], obs: &[f32]) {
     let obs = &obs[..prior.len()];
     let mut acc = [0f32; LANES];
     let mut p_chunks = prior.chunks_exact_mut(LANES);
@@ -377,6 +415,26 @@ mod tests {
             v[px * c + class] = 1.0;
         }
         v
+    }
+
+    #[test]
+    fn the_21_class_update_gives_the_bits_of_the_general_one() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(21);
+        for _ in 0..2000 {
+            // Observations both above and below the input floor, priors down to the state floor.
+            let obs: Vec<f32> = (0..21).map(|_| rng.random_range(0.0f32..1.0).powi(4)).collect();
+            let prior: Vec<f32> = (0..21).map(|_| rng.random_range(0.0f32..1.0).powi(8).max(STATE_FLOOR)).collect();
+            let (mut fixed, mut any) = (prior.clone(), prior);
+            bayes_update(&mut fixed, &obs);
+            bayes_update_any(&mut any, &obs);
+            assert_eq!(
+                fixed.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                any.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            let sum: f32 = fixed.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5, "{sum}");
+        }
     }
 
     #[test]

@@ -227,10 +227,12 @@ pub(crate) fn prefetch_lines<T>(values: &[T]) {
 
 /// Index of the pixel nearest to image coordinate `coord` (pixel centres at integers)
 /// along an axis of `size` pixels, if inside. A plain cast: `round` is a libm call here.
+/// Through i32, which is one instruction (the range is checked already; images are
+/// far narrower than 2^31 pixels): to usize it is a branchy sequence without AVX-512.
 #[inline]
 pub(crate) fn nearest_pixel(coord: f32, size: usize) -> Option<usize> {
     let t = coord + 0.5;
-    (t >= 0.0 && t < size as f32).then_some(t as usize)
+    (t >= 0.0 && t < size as f32).then_some(t as i32 as usize)
 }
 
 #[inline]
