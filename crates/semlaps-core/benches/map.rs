@@ -40,6 +40,35 @@ fn map_with(rec: &Recorded, voxel_size: f32) -> VoxelMap {
     map
 }
 
+/// Fusion as the pipeline meets it: a key-frame's probabilities fused right after that
+/// frame is integrated, with three other frames integrated in between, which push the
+/// label stores out of the caches (the criterion loop below fuses frame after frame into
+/// the same map and keeps them warm). The recorded walk is mapped three times over and
+/// the key-frames of the last two passes are timed: median ms, and voxels fused.
+fn fusion_in_sequence(rec: &Recorded, probs: &[f32]) -> (f64, usize) {
+    let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+    let (mut ms, mut voxels) = (Vec::new(), Vec::new());
+    for pass in 0..3 {
+        for (i, (d, col, p)) in rec.frames.iter().enumerate() {
+            let changed = map.integrate(d, Some(col), &rec.k, p).unwrap().blocks;
+            if i % 4 == 0 {
+                // Written just before, as the network's output is in the pipeline.
+                let fresh = probs.to_vec();
+                let img = ProbabilityImage { data: &fresh, width: 320, height: 240, classes: 21 };
+                let t = Instant::now();
+                let fused = map.fuse_in(&img, d, &rec.k, p, 0.05, Some(&changed)).unwrap();
+                if pass > 0 {
+                    ms.push(t.elapsed().as_secs_f64() * 1e3);
+                    voxels.push(fused.voxels);
+                }
+            }
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    voxels.sort_unstable();
+    (ms[ms.len() / 2], voxels[voxels.len() / 2])
+}
+
 fn bench_map(c: &mut Criterion) {
     let rec = record(40);
     for voxel_size in [0.02f32, 0.01] {
@@ -55,6 +84,11 @@ fn bench_map(c: &mut Criterion) {
     }
     let mut map = map_with(&rec, 0.02);
     let probs: Vec<f32> = (0..320 * 240).flat_map(|px| (0..21).map(move |c| ((px + c) % 21) as f32 / 210.0)).collect();
+    let (median, voxels) = fusion_in_sequence(&rec, &probs);
+    println!(
+        "fuse 320x240x21 in sequence (key-frame fused after its integration, 3 frames integrated in between): \
+         median {median:.2} ms, {voxels} voxels fused"
+    );
     let mut i = 0;
     c.bench_function("fuse 320x240x21 into a room map", |b| {
         b.iter(|| {
