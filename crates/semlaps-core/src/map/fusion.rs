@@ -350,7 +350,7 @@ impl VoxelMap {
         let mut ordered =
             blocks_in_image_order(&mut self.blocks, &self.keys, &selected, frame.voxel_size, &world_to_cam, k);
         let keys = &self.keys;
-        let results: Vec<(BlockKey, usize)> = ordered
+        let results: Vec<(usize, usize)> = ordered
             .par_chunks_mut(RUN_OF_BLOCKS)
             // Per-task scratch: the band voxels of a block that project into the image.
             .map_init(
@@ -371,8 +371,7 @@ impl VoxelMap {
                         frame.project(keys[*i], block, seen);
                         let fused = frame.fuse_seen(block, seen);
                         if fused > 0 {
-                            block.updated = revision;
-                            out.push((keys[*i], fused));
+                            out.push((*i, fused));
                         }
                     }
                     out
@@ -380,10 +379,13 @@ impl VoxelMap {
             )
             .flatten_iter()
             .collect();
+        for &(i, _) in &results {
+            self.revisions[i] = revision;
+        }
         Ok(FuseUpdate {
             revision,
             voxels: results.iter().map(|r| r.1).sum(),
-            blocks: results.into_iter().map(|r| r.0).collect(),
+            blocks: results.into_iter().map(|r| self.keys[r.0]).collect(),
         })
     }
 

@@ -212,9 +212,7 @@ impl VoxelMap {
             )));
         }
         for key in &new {
-            self.index.insert(*key, self.blocks.len() as u32);
-            self.keys.push(*key);
-            self.blocks.push(Block::new());
+            self.push_block(*key, Block::new(), 0);
         }
         let mut selected = vec![false; self.blocks.len()];
         for key in &touched {
@@ -240,16 +238,12 @@ impl VoxelMap {
         let ordered =
             blocks_in_image_order(&mut self.blocks, &self.keys, &selected, self.config.voxel_size, &world_to_cam, k);
         let keys = &self.keys;
-        let changed: Vec<BlockKey> = ordered
-            .into_par_iter()
-            .filter_map(|(i, block)| {
-                frame.update(keys[i], block, avx2).then(|| {
-                    block.updated = revision;
-                    keys[i]
-                })
-            })
-            .collect();
-        Ok(Update { revision, blocks: changed, allocated: new.len() })
+        let changed: Vec<usize> =
+            ordered.into_par_iter().filter_map(|(i, block)| frame.update(keys[i], block, avx2).then_some(i)).collect();
+        for &i in &changed {
+            self.revisions[i] = revision;
+        }
+        Ok(Update { revision, blocks: changed.into_iter().map(|i| self.keys[i]).collect(), allocated: new.len() })
     }
 
     pub(super) fn touched_blocks(

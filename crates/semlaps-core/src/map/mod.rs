@@ -121,8 +121,6 @@ pub struct Block {
     pub weight: [f32; BLOCK_VOXELS],
     /// Running mean colour, 0..255 per channel.
     pub color: [[f32; 3]; BLOCK_VOXELS],
-    /// The map revision that last changed this block (geometry or labels).
-    pub updated: u64,
     /// Fused class probabilities of the voxels that have been labelled.
     pub labels: Option<Box<LabelStore>>,
     /// Bit i (of word i / 64) is set when voxel i is observed and within the label band,
@@ -170,7 +168,6 @@ impl Block {
             tsdf: [1.0; BLOCK_VOXELS],
             weight: [0.0; BLOCK_VOXELS],
             color: [[0.0; 3]; BLOCK_VOXELS],
-            updated: 0,
             labels: None,
             label_band: [0; BLOCK_VOXELS / 64],
             near_surface: [0; BLOCK_VOXELS / 64],
@@ -247,6 +244,10 @@ pub struct VoxelMap {
     index: FxHashMap<BlockKey, u32>,
     keys: Vec<BlockKey>,
     blocks: Vec<Box<Block>>,
+    /// The revision that last changed each block (geometry or labels), beside the blocks
+    /// rather than in them: every key-frame asks it of thousands of blocks, and a field of
+    /// a 10 KB block out of the caches cost a miss per block.
+    revisions: Vec<u64>,
     frames: u64,
     revision: u64,
 }
@@ -261,6 +262,7 @@ impl VoxelMap {
             index: FxHashMap::default(),
             keys: Vec::new(),
             blocks: Vec::new(),
+            revisions: Vec::new(),
             frames: 0,
             revision: 0,
         })
@@ -292,7 +294,7 @@ impl VoxelMap {
     /// Blocks whose contents changed after `revision`.
     pub fn changed_blocks(&self, revision: u64) -> Vec<BlockKey> {
         let mut keys: Vec<BlockKey> =
-            (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > revision).map(|i| self.keys[i]).collect();
+            (0..self.blocks.len()).filter(|&i| self.revisions[i] > revision).map(|i| self.keys[i]).collect();
         keys.sort_unstable();
         keys
     }
@@ -303,8 +305,8 @@ impl VoxelMap {
     pub fn changed_blocks_and_neighbours(&self, revision: u64) -> Vec<BlockKey> {
         // Marks by block slot: a set of keys cost an insertion for each of the 27.
         let mut taken = vec![false; self.blocks.len()];
-        for (i, block) in self.blocks.iter().enumerate() {
-            if block.updated <= revision {
+        for (i, &changed) in self.revisions.iter().enumerate() {
+            if changed <= revision {
                 continue;
             }
             let k = self.keys[i];
@@ -339,6 +341,19 @@ impl VoxelMap {
 
     pub fn block(&self, key: &BlockKey) -> Option<&Block> {
         self.index.get(key).map(|&i| &*self.blocks[i as usize])
+    }
+
+    /// The revision that last changed block `key` (geometry or labels), if allocated.
+    pub fn block_revision(&self, key: &BlockKey) -> Option<u64> {
+        self.index.get(key).map(|&i| self.revisions[i as usize])
+    }
+
+    /// Adds `block` at `key` (not yet in the map), last changed at `revision`.
+    fn push_block(&mut self, key: BlockKey, block: Box<Block>, revision: u64) {
+        self.index.insert(key, self.blocks.len() as u32);
+        self.keys.push(key);
+        self.blocks.push(block);
+        self.revisions.push(revision);
     }
 
     /// (tsdf, weight) of the voxel with global integer coordinates `v`, if allocated.

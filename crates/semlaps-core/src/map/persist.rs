@@ -99,9 +99,9 @@ pub fn encode(map: &VoxelMap) -> Vec<u8> {
     w.u64(map.frames);
     w.u64(map.revision);
     w.u64(map.blocks.len() as u64);
-    for (key, b) in map.keys.iter().zip(&map.blocks) {
+    for ((key, b), &revision) in map.keys.iter().zip(&map.blocks).zip(&map.revisions) {
         key.iter().for_each(|&k| w.i32(k));
-        w.u64(b.updated);
+        w.u64(revision);
         w.f32s(&b.tsdf);
         w.f32s(&b.weight);
         w.f32s(b.color.as_flattened());
@@ -156,7 +156,7 @@ pub fn decode(data: &[u8]) -> Result<VoxelMap> {
     for _ in 0..n {
         let key: BlockKey = [r.i32()?, r.i32()?, r.i32()?];
         let mut b = Block::new();
-        b.updated = r.u64()?;
+        let revision = r.u64()?;
         r.f32s(&mut b.tsdf)?;
         r.f32s(&mut b.weight)?;
         b.refresh_masks(map.config.label_band());
@@ -175,11 +175,10 @@ pub fn decode(data: &[u8]) -> Result<VoxelMap> {
             store.observations = (0..count).map(|_| r.u32()).collect::<Result<_>>()?;
             b.labels = Some(store);
         }
-        if map.index.insert(key, map.blocks.len() as u32).is_some() {
+        if map.index.contains_key(&key) {
             return Err(Error::invalid(format!("map file repeats block {key:?}")));
         }
-        map.keys.push(key);
-        map.blocks.push(b);
+        map.push_block(key, b, revision);
     }
     if r.at != body.len() {
         return Err(Error::invalid("map file has trailing bytes"));
@@ -228,6 +227,10 @@ mod tests {
         let back = decode(&bytes).unwrap();
         assert_eq!(encode(&back), bytes);
         assert_eq!((back.block_count(), back.frame_count(), back.revision()), (map.block_count(), 1, 2));
+        // Per-block revisions too: the fused blocks changed after the integration.
+        assert!(!map.changed_blocks(1).is_empty());
+        assert_eq!(back.changed_blocks(1), map.changed_blocks(1));
+        assert_eq!(back.changed_blocks(0), map.changed_blocks(0));
     }
 
     #[test]

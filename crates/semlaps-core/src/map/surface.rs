@@ -45,7 +45,7 @@ impl VoxelMap {
     /// Surface voxels with at least `min_weight`, in blocks changed after revision `since`
     /// (0 = all). Ordered by block key, then voxel index: deterministic.
     pub fn surface(&self, min_weight: f32, since: u64) -> Surface {
-        let mut order: Vec<usize> = (0..self.blocks.len()).filter(|&i| self.blocks[i].updated > since).collect();
+        let mut order: Vec<usize> = (0..self.blocks.len()).filter(|&i| self.revisions[i] > since).collect();
         order.sort_unstable_by_key(|&i| self.keys[i]);
         self.surface_of(min_weight, &order)
     }

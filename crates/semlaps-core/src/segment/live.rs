@@ -106,7 +106,7 @@ impl IncrementalQpos {
             let since = since?;
             let (generation, means) = cache.rows.get(id as usize)?.as_ref()?;
             let fresh = *generation == self.generation(id)
-                && self.members(id).all(|(key, _)| map.block(&key).is_some_and(|b| b.updated <= since));
+                && self.members(id).all(|(key, _)| map.block_revision(&key).is_some_and(|r| r <= since));
             fresh.then(|| means.clone())
         };
         let rows: Vec<(bool, MapMeans)> = ids
