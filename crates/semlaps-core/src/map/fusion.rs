@@ -78,8 +78,8 @@ const LANES: usize = 8;
 
 /// Multiplies `obs` (floored) into `prior` and renormalises. The ScanNet class count
 /// takes a copy compiled for its length: unrolled, without bounds checks or remainder
-/// loops, it runs a third of the instructions of the general loop. Both sum in the same
-/// order, so they give the same bits.
+/// loops, a fused voxel costs about 145 instructions instead of 220. Both sum in the
+/// same order, so they give the same bits.
 #[inline]
 fn bayes_update(prior: &mut [f32], obs: &[f32]) {
     const SCANNET_CLASSES: usize = 21;
