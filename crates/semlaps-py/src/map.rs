@@ -100,8 +100,8 @@ impl VoxelMap {
     }
 
     /// Keys (B, 3) int32 of the blocks changed after revision `since`, sorted; with
-    /// `neighbours`, also the allocated blocks around them, whose surface voxels a change
-    /// can affect too (what incremental over-segmentation needs).
+    /// `neighbours`, also the allocated blocks across their faces, whose surface voxels a
+    /// change can affect too (what incremental over-segmentation needs).
     #[pyo3(signature = (since=0, neighbours=false))]
     fn changed_blocks<'py>(
         &self,

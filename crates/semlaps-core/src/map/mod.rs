@@ -299,11 +299,12 @@ impl VoxelMap {
         keys
     }
 
-    /// The blocks changed after `revision` and the allocated blocks around them (26-ring):
+    /// The blocks changed after `revision` and the allocated blocks across their faces:
     /// a change can turn voxels across a block border into (or out of) surface voxels,
-    /// since the surface test and the normals read the neighbouring voxels.
+    /// since the surface test and the normals read the six face neighbours of a voxel.
+    /// (Blocks that only share an edge or a corner with a change read nothing of it.)
     pub fn changed_blocks_and_neighbours(&self, revision: u64) -> Vec<BlockKey> {
-        // Marks by block slot: a set of keys cost an insertion for each of the 27.
+        // Marks by block slot: a set of keys cost an insertion for each of the 7.
         let mut taken = vec![false; self.blocks.len()];
         for (i, &changed) in self.revisions.iter().enumerate() {
             if changed <= revision {
@@ -311,8 +312,9 @@ impl VoxelMap {
             }
             let k = self.keys[i];
             taken[i] = true;
-            for d in (0..27).filter(|&d| d != 13) {
-                let n = [k[0] + d % 3 - 1, k[1] + (d / 3) % 3 - 1, k[2] + d / 9 - 1];
+            for face in 0..6 {
+                let mut n = k;
+                n[face / 2] += if face % 2 == 0 { -1 } else { 1 };
                 if let Some(&j) = self.index.get(&n) {
                     taken[j as usize] = true;
                 }

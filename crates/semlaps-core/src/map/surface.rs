@@ -245,19 +245,47 @@ mod tests {
     }
 
     #[test]
-    fn changed_blocks_and_neighbours_are_the_allocated_blocks_next_to_a_change() {
+    fn changed_blocks_and_neighbours_are_the_allocated_blocks_across_a_face_of_a_change() {
         let (map, before) = two_views();
         let changed = map.changed_blocks(before);
         let mut want: Vec<super::super::BlockKey> = map
             .keys
             .iter()
             .copied()
-            .filter(|k| changed.iter().any(|c| (0..3).all(|a| (k[a] - c[a]).abs() <= 1)))
+            .filter(|k| changed.iter().any(|c| (0..3).map(|a| (k[a] - c[a]).abs()).sum::<i32>() <= 1))
             .collect();
         want.sort_unstable();
         let got = map.changed_blocks_and_neighbours(before);
         assert!(got.len() > changed.len() && changed.len() < map.block_count(), "{} {}", got.len(), changed.len());
         assert_eq!(got, want);
+    }
+
+    #[test]
+    fn only_blocks_across_a_face_of_a_change_change_their_surface() {
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        use std::collections::{HashMap, HashSet};
+        let scene = Scene::generate(5, &SceneConfig::default());
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let (mut kept, mut needed) = (0, 0);
+        for pose in trajectory::walk(&scene, 60, &Default::default()).iter().step_by(6) {
+            let all = map.keys.clone();
+            let before: HashMap<_, _> = map.block_surfaces_in(0.0, &all).into_iter().collect();
+            let revision = map.revision();
+            let r = render::render(&scene, &k, pose);
+            map.integrate(&r.depth, None, &k, pose).unwrap();
+            let changed: HashSet<_> = map.changed_blocks(revision).into_iter().collect();
+            let ring: HashSet<_> = map.changed_blocks_and_neighbours(revision).into_iter().collect();
+            for (key, points) in map.block_surfaces_in(0.0, &all) {
+                if !ring.contains(&key) {
+                    assert_eq!(points, before[&key], "block {key:?} changed outside the ring");
+                    kept += 1;
+                } else if !changed.contains(&key) && points != before[&key] {
+                    needed += 1; // an unchanged block whose surface a neighbour's change moved
+                }
+            }
+        }
+        assert!(kept > 100 && needed > 0, "{kept} blocks kept, {needed} needed the ring");
     }
 
     #[test]
