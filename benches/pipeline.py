@@ -2,14 +2,17 @@
 per-stage median ms on key-frames and the end-to-end frame rate, with the LPN on every
 frame and on every 10th.
 
-    python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480]
+    python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480] [--segconv A.onnx B.onnx]
     (after `maturin develop --release`)
+
+With several SegConvNet models, each runs on the same frames, one after the other.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -22,14 +25,16 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--sizes", nargs="+", default=["320x240", "640x480"])
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
+    parser.add_argument("--segconv", nargs="+", default=[None], help="SegConvNet ONNX files (default: the shipped one)")
     args = parser.parse_args()
-    print(f"{'size':8s} {'key every':>9s} " + " ".join(f"{s:>9s}" for s in STAGES) + f" {'key total':>9s} {'fps':>6s}")
+    stages = " ".join(f"{s:>9s}" for s in STAGES)
+    print(f"{'size':8s} {'key every':>9s} {stages} {'key total':>9s} {'fps':>6s}  segconv")
     for size in args.sizes:
         w, h = (int(x) for x in size.split("x"))
         seq = SyntheticSequence(seed=7, frames=args.frames, width=w, height=h, sensor="kinect")
         frames = [seq[i] for i in range(len(seq))]  # rendering is not part of the pipeline
-        for key_every in (1, 10):
-            mapper = Mapper(MapperConfig(key_every=key_every, threads=args.threads))
+        for key_every, model in ((k, m) for k in (1, 10) for m in args.segconv):
+            mapper = Mapper(MapperConfig(key_every=key_every, threads=args.threads, segconv_model=model))
             start = time.perf_counter()
             for f in frames:
                 mapper.step(f)
@@ -38,7 +43,8 @@ def main() -> None:
             medians = [np.median([r[s] for r in keys]) for s in STAGES]
             total = np.median([r["total"] for r in keys])
             cells = " ".join(f"{m:9.1f}" for m in medians)
-            print(f"{size:8s} {key_every:9d} {cells} {total:9.1f} {fps:6.1f}")
+            name = Path(model).name if model else "shipped"
+            print(f"{size:8s} {key_every:9d} {cells} {total:9.1f} {fps:6.1f}  {name}")
 
 
 if __name__ == "__main__":
