@@ -232,6 +232,13 @@ pub(crate) fn nearest_pixel(coord: f32, size: usize) -> Option<usize> {
     (t >= 0.0 && t < size as f32).then_some(t as i32 as usize)
 }
 
+/// The block across face `face` of block `key`, faces ordered -x, +x, -y, +y, -z, +z.
+#[inline]
+pub(crate) fn face_neighbour(mut key: BlockKey, face: usize) -> BlockKey {
+    key[face / 2] += if face % 2 == 0 { -1 } else { 1 };
+    key
+}
+
 #[inline]
 pub fn voxel_index(x: usize, y: usize, z: usize) -> usize {
     x + BLOCK_SIDE * (y + BLOCK_SIDE * z)
@@ -313,9 +320,7 @@ impl VoxelMap {
             let k = self.keys[i];
             taken[i] = true;
             for face in 0..6 {
-                let mut n = k;
-                n[face / 2] += if face % 2 == 0 { -1 } else { 1 };
-                if let Some(&j) = self.index.get(&n) {
+                if let Some(&j) = self.index.get(&face_neighbour(k, face)) {
                     taken[j as usize] = true;
                 }
             }

@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{voxel_index, Block, VoxelMap, BLOCK_SIDE};
+use super::{face_neighbour, voxel_index, Block, VoxelMap, BLOCK_SIDE};
 
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
@@ -86,11 +86,7 @@ impl VoxelMap {
     /// voxel index order.
     fn scan_block(&self, bi: usize, min_weight: f32, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
         let (key, block) = (self.keys[bi], &self.blocks[bi]);
-        let faces: [Option<&Block>; 6] = std::array::from_fn(|f| {
-            let mut k = key;
-            k[f / 2] += if f % 2 == 0 { -1 } else { 1 };
-            self.block(&k)
-        });
+        let faces: [Option<&Block>; 6] = std::array::from_fn(|f| self.block(&face_neighbour(key, f)));
         let s = BLOCK_SIDE as i64;
         // The candidates (observed, near zero) from the block's mask, which integration
         // keeps: reading the whole distance field was a third of the scan.
