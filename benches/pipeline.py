@@ -27,6 +27,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
     parser.add_argument("--segconv", nargs="+", default=[None], help="SegConvNet ONNX files (default: the shipped one)")
     args = parser.parse_args()
+    missing = [m for m in args.segconv if m is not None and not Path(m).is_file()]
+    if missing:
+        parser.error(f"no such SegConvNet model: {', '.join(missing)}")
     stages = " ".join(f"{s:>9s}" for s in STAGES)
     print(f"{'size':8s} {'key every':>9s} {stages} {'key total':>9s} {'fps':>6s}  segconv")
     for size in args.sizes:
