@@ -9,6 +9,7 @@ use rustc_hash::FxHashSet;
 use super::incremental::IncrementalQpos;
 use super::table::{NearestSearch, SegmentTable};
 use crate::map::VoxelMap;
+use crate::spatial::distance2;
 use crate::{Error, Result};
 
 /// A segment's mean colour and mean class probabilities, read from the map.
@@ -188,37 +189,51 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
             changed.mark(&e.centroid);
         }
     }
-    let dist2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>();
-    let search = NearestSearch::new(centroids, k);
-    let rows: Vec<(Vec<u32>, bool)> = ids
-        .par_iter()
-        .zip(centroids)
+    let search = NearestSearch::new(centroids, k, (cache.reach > 0.0).then_some(cache.reach));
+    let mut rows = vec![0u32; ids.len() * k];
+    let reused: Vec<bool> = rows
+        .par_chunks_mut(k)
+        .zip(ids.par_iter().zip(centroids))
         .enumerate()
-        .map(|(r, (&id, c))| {
-            let Some(e) = last(id) else { return (search.row(r, None), false) };
-            let members: Option<Vec<u32>> =
-                e.ids.iter().map(|&m| row_of.get(m as usize).copied().filter(|&q| q != u32::MAX)).collect();
-            let Some(members) = members else { return (search.row(r, None), false) };
-            let far = members.iter().fold(0f64, |far, &q| far.max(dist2(c, &centroids[q as usize])));
-            if e.centroid == *c && !changed.near(c, far) {
-                return (members, true);
+        .map_init(Vec::new, |found, (r, (row, (&id, c)))| {
+            let Some(e) = last(id) else {
+                search.row(r, None, found, row);
+                return false;
+            };
+            // The last members, as rows of this table, and the farthest of them.
+            let mut far = 0f64;
+            for (slot, &m) in row.iter_mut().zip(&e.ids) {
+                match row_of.get(m as usize).copied().filter(|&q| q != u32::MAX) {
+                    Some(q) => {
+                        *slot = q;
+                        far = far.max(distance2(c, &centroids[q as usize]));
+                    }
+                    None => {
+                        search.row(r, None, found, row);
+                        return false;
+                    }
+                }
             }
-            (search.row(r, Some(far)), false)
+            if e.centroid == *c && !changed.near(c, far) {
+                return true;
+            }
+            search.row(r, Some(far), found, row);
+            false
         })
         .collect();
-    cache.nearest_reused = rows.iter().filter(|r| r.1).count();
+    cache.nearest_reused = reused.iter().filter(|&&r| r).count();
     let mut reach: Vec<f64> =
-        rows.iter().zip(centroids).map(|((row, _), c)| dist2(c, &centroids[row[k - 1] as usize])).collect();
+        rows.chunks_exact(k).zip(centroids).map(|(row, c)| distance2(c, &centroids[row[k - 1] as usize])).collect();
     let mid = reach.len() / 2;
     cache.reach = if reach.is_empty() { 0.0 } else { reach.select_nth_unstable_by(mid, f64::total_cmp).1.sqrt() };
     let max_id = ids.last().map_or(0, |&id| id as usize + 1);
     cache.nearest.clear();
     cache.nearest.resize(max_id.max(cache.rows.len()), None);
-    for ((row, _), (&id, c)) in rows.iter().zip(ids.iter().zip(centroids)) {
+    for (row, (&id, c)) in rows.chunks_exact(k).zip(ids.iter().zip(centroids)) {
         let ids = row.iter().map(|&j| ids[j as usize]).collect();
         cache.nearest[id as usize] = Some(LastNearest { centroid: *c, ids });
     }
-    rows.into_iter().flat_map(|r| r.0).collect()
+    rows
 }
 
 #[cfg(test)]

@@ -1,12 +1,12 @@
 //! Segments as data for the segment network: per-segment statistics, the K nearest
 //! segments by centroid (self first) and which segments touch in the element graph.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
 use super::stats::SegmentStats;
 use super::Graph;
+use crate::spatial::{distance2, PointGrid};
 use crate::{Error, Result};
 
 #[derive(Clone, Debug, Default)]
@@ -108,59 +108,72 @@ pub(crate) fn nearest_segments_bounded(
     k: usize,
     bound: impl Fn(usize) -> Option<f64> + Sync,
 ) -> Vec<u32> {
-    let search = NearestSearch::new(centroids, k);
-    centroids.par_iter().enumerate().flat_map_iter(|(l, _)| search.row(l, bound(l))).collect()
+    let search = NearestSearch::new(centroids, k, None);
+    let mut rows = vec![0u32; centroids.len() * k];
+    rows.par_chunks_mut(k).enumerate().for_each_init(Vec::new, |found, (l, row)| search.row(l, bound(l), found, row));
+    rows
 }
 
 /// The k-nearest search of `nearest_segments`, one row at a time.
 pub(crate) struct NearestSearch<'a> {
-    tree: ImmutableKdTree<f64, 3>,
-    centroids: &'a [[f64; 3]],
+    grid: PointGrid<'a>,
     k: usize,
 }
 
 impl<'a> NearestSearch<'a> {
-    pub(crate) fn new(centroids: &'a [[f64; 3]], k: usize) -> Self {
-        NearestSearch { tree: ImmutableKdTree::new_from_slice(centroids), centroids, k }
+    /// `reach`: about the distance within which a centroid has its k nearest, if known
+    /// (the grid's cells are made that size); else it is guessed from the points.
+    pub(crate) fn new(centroids: &'a [[f64; 3]], k: usize, reach: Option<f64>) -> Self {
+        let side = reach.filter(|r| r.is_finite() && *r > 0.0).unwrap_or_else(|| typical_reach(centroids, k));
+        NearestSearch { grid: PointGrid::new(centroids, side), k }
     }
 
-    /// Row `l`: itself, then its k - 1 nearest others, nearest first, ties by index.
-    /// `bound` as in `nearest_segments_bounded`.
-    pub(crate) fn row(&self, l: usize, bound: Option<f64>) -> Vec<u32> {
-        let (tree, c, k) = (&self.tree, &self.centroids[l], self.k);
+    /// Row `l` into `row` (k long): itself, then its k - 1 nearest others, nearest first,
+    /// ties by index. `bound` as in `nearest_segments_bounded`; `found` is scratch.
+    pub(crate) fn row(&self, l: usize, bound: Option<f64>, found: &mut Vec<(f64, u32)>, row: &mut [u32]) {
+        let k = self.k;
+        row[0] = l as u32;
         if k == 1 {
-            return vec![l as u32];
+            return;
         }
         // A little slack, so that rounding in a bound computed elsewhere loses no point.
         let widen = |d2: f64| d2 * (1.0 + 1e-9) + 1e-18;
-        let within = |radius: f64| {
-            let mut found: Vec<(f64, u32)> = tree
-                .within_unsorted::<SquaredEuclidean>(c, widen(radius))
-                .iter()
-                .map(|nn| (nn.distance, nn.item as u32))
-                .filter(|&(_, j)| j != l as u32)
-                .collect();
+        let bounded = bound.is_some_and(|b| {
+            self.grid.within(l, widen(b), found);
+            found.len() + 1 >= k
+        });
+        if bounded {
+            let nth = k - 2;
+            found.select_nth_unstable_by(nth, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            found.truncate(k - 1);
             found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            found
-        };
-        let mut others = bound.map(within).filter(|o| o.len() + 1 >= k);
-        if others.is_none() {
-            // One more than needed: the extra one shows whether a tie straddles the last
-            // place, and only then (or when coincident points crowded the segment itself
-            // out) does every point up to that distance have to be looked at.
-            let kk = std::num::NonZero::new((k + 1).min(self.centroids.len())).expect("k > 0");
-            let found = tree.nearest_n::<SquaredEuclidean>(c, kk);
-            let mut near: Vec<(f64, u32)> =
-                found.iter().map(|nn| (nn.distance, nn.item as u32)).filter(|&(_, j)| j != l as u32).collect();
-            near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            let settled = near.len() < found.len() && (near.len() < k || near[k - 1].0 > near[k - 2].0);
-            others = Some(if settled { near } else { within(near.last().map_or(0.0, |o| o.0)) });
+        } else {
+            self.grid.nearest(l, k - 1, found);
         }
-        let mut row = Vec::with_capacity(k);
-        row.push(l as u32);
-        row.extend(others.expect("a search").iter().map(|o| o.1).take(k - 1));
-        row
+        for (slot, f) in row[1..].iter_mut().zip(found.iter()) {
+            *slot = f.1;
+        }
     }
+}
+
+/// About the distance within which a centroid finds its `k` nearest: the median over a
+/// few sampled centroids, by brute force.
+fn typical_reach(centroids: &[[f64; 3]], k: usize) -> f64 {
+    let n = centroids.len();
+    if n <= 1 {
+        return 1.0;
+    }
+    let step = n.div_ceil(16);
+    let mut reach: Vec<f64> = (0..n)
+        .step_by(step)
+        .map(|l| {
+            let mut d: Vec<f64> = centroids.iter().map(|c| distance2(&centroids[l], c)).collect();
+            let nth = k.min(n - 1);
+            *d.select_nth_unstable_by(nth, f64::total_cmp).1
+        })
+        .collect();
+    let mid = reach.len() / 2;
+    reach.select_nth_unstable_by(mid, f64::total_cmp).1.sqrt()
 }
 
 #[cfg(test)]
