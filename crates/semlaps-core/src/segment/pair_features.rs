@@ -28,8 +28,8 @@ impl KernelLayout {
     pub fn width(&self) -> usize {
         match (self.view_invariant, self.directional_variances) {
             (false, _) => 3,
-            (true, true) => 13,
-            (true, false) => 11,
+            (true, true) => FULL_WIDTH,
+            (true, false) => FULL_WIDTH - 2,
         }
     }
 }
@@ -89,15 +89,12 @@ fn perpendicular(u: [f32; 3]) -> [f32; 3] {
     scale(p, 1.0 / norm(p).max(ZERO_OFFSET))
 }
 
-/// The kernel inputs of segment x and neighbour y, written into `out` (layout.width() values):
-/// r, then [n_x.n_y, r^.n_x, r^.n_y, n_y.v, n_y.w, r.n_x, r.(n_y x n_x), |r|, sigma_x, sigma_y]
-/// with (r^, v, w) the frame Gram-Schmidt builds from r^ and n_x.
-fn pair(s: &Segments, x: usize, y: usize, layout: KernelLayout, out: &mut [f32]) {
+/// The full kernel inputs of segment x and neighbour y: r, then [n_x.n_y, r^.n_x,
+/// r^.n_y, n_y.v, n_y.w, r.n_x, r.(n_y x n_x), |r|, sigma_x, sigma_y] with (r^, v, w)
+/// the frame Gram-Schmidt builds from r^ and n_x. (A layout takes a prefix of them.)
+#[inline(always)]
+fn pair(s: &Segments, x: usize, y: usize) -> [f32; FULL_WIDTH] {
     let r = sub(s.centres[y], s.centres[x]);
-    out[..3].copy_from_slice(&r);
-    if !layout.view_invariant {
-        return;
-    }
     let (nx, ny) = (s.normals[x], s.normals[y]);
     let dist = norm(r);
     let r_hat = scale(r, 1.0 / dist.max(ZERO_OFFSET));
@@ -113,7 +110,10 @@ fn pair(s: &Segments, x: usize, y: usize, layout: KernelLayout, out: &mut [f32])
         nx
     };
     let w = cross(r_hat, v);
-    let phi = [
+    [
+        r[0],
+        r[1],
+        r[2],
         dot(nx, ny),
         dot(r_hat, nx),
         dot(r_hat, ny),
@@ -124,9 +124,24 @@ fn pair(s: &Segments, x: usize, y: usize, layout: KernelLayout, out: &mut [f32])
         dist,
         spread(&s.covariances[x], r_hat),
         spread(&s.covariances[y], r_hat),
-    ];
-    let n = layout.width() - 3;
-    out[3..].copy_from_slice(&phi[..n]);
+    ]
+}
+
+/// Values per pair with every input (`KernelLayout::width` of the full layout).
+const FULL_WIDTH: usize = 13;
+
+/// Writes the inputs of row `x` (its k neighbours) into `out`, `W` values per pair: a
+/// length known when compiling makes each pair's copy a few moves, not a memcpy call.
+#[inline]
+fn row_into<const W: usize>(s: &Segments, x: usize, out: &mut [f32]) {
+    for (slot, &y) in out.chunks_exact_mut(W).zip(&s.neighbours[x * s.k..(x + 1) * s.k]) {
+        let slot: &mut [f32; W] = slot.try_into().expect("chunks of W");
+        if W == 3 {
+            slot.copy_from_slice(&sub(s.centres[y as usize], s.centres[x])[..W]);
+        } else {
+            slot.copy_from_slice(&pair(s, x, y as usize)[..W]);
+        }
+    }
 }
 
 /// Kernel inputs (rows.len() x k x layout.width(), row-major) of the segments `rows`.
@@ -150,10 +165,10 @@ pub fn kernel_inputs(s: &Segments, rows: &[usize], layout: KernelLayout) -> Resu
     }
     let d = layout.width();
     let mut out = vec![0.0f32; rows.len() * s.k * d];
-    out.par_chunks_mut(s.k * d).zip(rows.par_iter()).for_each(|(block, &x)| {
-        for (slot, &y) in block.chunks_exact_mut(d).zip(&s.neighbours[x * s.k..(x + 1) * s.k]) {
-            pair(s, x, y as usize, layout, slot);
-        }
+    out.par_chunks_mut(s.k * d).zip(rows.par_iter()).for_each(|(block, &x)| match d {
+        3 => row_into::<3>(s, x, block),
+        11 => row_into::<11>(s, x, block),
+        _ => row_into::<FULL_WIDTH>(s, x, block),
     });
     Ok(out)
 }
