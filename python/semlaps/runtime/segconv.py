@@ -154,15 +154,16 @@ class IncrementalSegConv:
             dirty = lists_changed | (dirty | geometry_changed)[neighbours].any(axis=1)
             rows.append(np.flatnonzero(dirty))
 
-        caches = []
-        for i in range(rt.layers):
-            c = np.zeros((s, rt.channels), np.float32)
-            if kept.size:
-                c[kept] = self.caches[i][old[kept]]
-            caches.append(c)
-        logits = np.zeros((s, rt.config["num_classes"]), np.float32)
+        # Last run's values and logits by row, one gather each: a new segment's row holds
+        # another's, but a new segment's features count as changed, so every layer
+        # recomputes it.
         if kept.size:
-            logits[kept] = self.logits[old[kept]]
+            source = np.maximum(old, 0)
+            caches = [c[source] for c in self.caches]
+            logits = self.logits[source]
+        else:
+            caches = [np.zeros((s, rt.channels), np.float32) for _ in range(rt.layers)]
+            logits = np.zeros((s, rt.config["num_classes"]), np.float32)
         if rows[-1].size:
             new_logits, caches = rt.step(inputs, rows, caches)
             logits[rows[-1]] = new_logits
