@@ -269,8 +269,34 @@ def test_incremental_inference_equals_a_full_run_and_recomputes_only_what_change
     assert inc.last.recomputed == 0
     np.testing.assert_allclose(before, rt(y), atol=1e-6)
 
-    with pytest.raises(ValueError, match="distinct id"):
+    with pytest.raises(ValueError, match="appears twice"):
         inc.update(np.zeros(len(new_ids), np.int64), y)
+    # The refused call changed nothing.
+    np.testing.assert_allclose(inc.update(new_ids[order], y), before)
+    assert inc.last.recomputed == 0
+
+
+def test_rerun_rows_refuse_bad_inputs_with_a_clear_message():
+    import numpy as np
+
+    from semlaps import _core
+
+    x = _inputs(20, 4, seed=3)
+    x["neighbours"] = np.ascontiguousarray(_knn(x["centres"], 4))
+    now = {**x, "ids": np.arange(20, dtype=np.int64)}
+    empty = {k: v[:0] for k, v in now.items()}
+    old, rows, changed = _core.segconv_rerun(empty, now, 2)
+    assert (old == -1).all() and changed == 20 and [len(r) for r in rows] == [20, 20, 20]
+    old, rows, changed = _core.segconv_rerun(now, now, 2)
+    assert (old == np.arange(20)).all() and changed == 0 and all(len(r) == 0 for r in rows)
+    with pytest.raises(ValueError, match="float32"):
+        _core.segconv_rerun(empty, {**now, "features": now["features"].astype(np.float64)}, 2)
+    with pytest.raises(ValueError, match="lack"):
+        _core.segconv_rerun(empty, {k: v for k, v in now.items() if k != "normals"}, 2)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        _core.segconv_rerun(empty, {**now, "centres": np.asfortranarray(now["centres"])}, 2)
+    with pytest.raises(ValueError, match="features and neighbours"):
+        _core.segconv_rerun(now, {**now, "features": now["features"][:, :10].copy()}, 2)
 
 
 def test_rotation_augmentation_moves_everything_alike_and_keeps_phi():

@@ -25,6 +25,7 @@ __all__ = [
     "qpos_mesh",
     "qpos_voxels",
     "segconv_kernel_inputs",
+    "segconv_rerun",
     "segment_table_mesh",
     "segment_table_voxels",
     "segmentation_metrics",
@@ -266,3 +267,13 @@ def segconv_kernel_inputs(
     view_invariant: bool = True,
     directional_variances: bool = True,
 ) -> NDArray[np.float32]: ...
+def segconv_rerun(
+    last: dict[str, NDArray[Any]],
+    now: dict[str, NDArray[Any]],
+    layers: int,
+) -> tuple[NDArray[np.int64], list[NDArray[np.int64]], int]:
+    """Which rows an incremental SegConvNet run recomputes. `last` and `now` hold ids
+    (S,) int64, features (S, F), centres and normals (S, 3), covariances (S, 3, 3)
+    float32 and neighbours (S, K) int64 (`last` may hold no segments). Returns each
+    segment's row in the last run (-1: new), `layers` + 1 ascending row lists, and the
+    number of segments whose inputs or neighbour list changed."""

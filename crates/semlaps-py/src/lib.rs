@@ -309,6 +309,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(segment::segment_table_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segment_table_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(segment::segconv_kernel_inputs, m)?)?;
+    m.add_function(wrap_pyfunction!(segment::segconv_rerun, m)?)?;
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     m.add_function(wrap_pyfunction!(class_planes_to_pixels, m)?)?;

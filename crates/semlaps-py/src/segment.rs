@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use semlaps_core::segment::{
-    felzenszwalb, incremental, metrics, pair_features, qpos, supervoxel, table, Graph, MergeRule, QposConfig,
+    felzenszwalb, incremental, metrics, pair_features, qpos, rerun, supervoxel, table, Graph, MergeRule, QposConfig,
     TableCache,
 };
 
@@ -466,4 +466,93 @@ pub fn segconv_kernel_inputs<'py>(
     let out = numpy::ndarray::Array3::from_shape_vec((rows.len(), k, layout.width()), out)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(out.into_pyarray(py))
+}
+
+/// One segment map as `segconv_rerun` reads it: a dict of C-contiguous arrays.
+fn network_inputs<'py>(d: &Bound<'py, PyDict>, what: &str) -> PyResult<NetworkArrays<'py>> {
+    let get = |name: &str| -> PyResult<Bound<'py, PyAny>> {
+        d.get_item(name)?.ok_or_else(|| PyValueError::new_err(format!("{what} inputs lack {name:?}")))
+    };
+    let floats = |name: &str| -> PyResult<numpy::PyReadonlyArrayDyn<'py, f32>> {
+        get(name)?.extract().map_err(|_| PyValueError::new_err(format!("{what} {name} must be a float32 array")))
+    };
+    let ints = |name: &str| -> PyResult<numpy::PyReadonlyArrayDyn<'py, i64>> {
+        get(name)?.extract().map_err(|_| PyValueError::new_err(format!("{what} {name} must be an int64 array")))
+    };
+    Ok(NetworkArrays {
+        ids: ints("ids")?,
+        features: floats("features")?,
+        centres: floats("centres")?,
+        normals: floats("normals")?,
+        covariances: floats("covariances")?,
+        neighbours: ints("neighbours")?,
+    })
+}
+
+struct NetworkArrays<'py> {
+    ids: numpy::PyReadonlyArrayDyn<'py, i64>,
+    features: numpy::PyReadonlyArrayDyn<'py, f32>,
+    centres: numpy::PyReadonlyArrayDyn<'py, f32>,
+    normals: numpy::PyReadonlyArrayDyn<'py, f32>,
+    covariances: numpy::PyReadonlyArrayDyn<'py, f32>,
+    neighbours: numpy::PyReadonlyArrayDyn<'py, i64>,
+}
+
+impl NetworkArrays<'_> {
+    fn view(&self) -> PyResult<rerun::NetworkInputs<'_>> {
+        fn flat<'a, T: numpy::Element>(a: &'a numpy::PyReadonlyArrayDyn<'_, T>, name: &str) -> PyResult<&'a [T]> {
+            use numpy::PyUntypedArrayMethods;
+            // `as_slice` takes Fortran order too, whose rows are not runs of memory.
+            let c_order = a.is_c_contiguous();
+            a.as_slice()
+                .ok()
+                .filter(|_| c_order)
+                .ok_or_else(|| PyValueError::new_err(format!("{name} must be C-contiguous")))
+        }
+        Ok(rerun::NetworkInputs {
+            ids: flat(&self.ids, "ids")?,
+            features: flat(&self.features, "features")?,
+            centres: flat(&self.centres, "centres")?,
+            normals: flat(&self.normals, "normals")?,
+            covariances: flat(&self.covariances, "covariances")?,
+            neighbours: flat(&self.neighbours, "neighbours")?,
+        })
+    }
+
+    /// (features per segment, neighbours per segment), from the array shapes.
+    fn widths(&self) -> (usize, usize) {
+        use numpy::PyUntypedArrayMethods;
+        let width = |shape: &[usize]| shape.get(1).copied().unwrap_or(0);
+        (width(self.features.shape()), width(self.neighbours.shape()))
+    }
+}
+
+/// (rows in the last run, row lists per layer, segments changed).
+type RerunArrays<'py> = (Bound<'py, PyArray1<i64>>, Vec<Bound<'py, PyArray1<i64>>>, usize);
+
+/// Which rows an incremental SegConvNet run recomputes (see `semlaps_core::segment::rerun`):
+/// `last` and `now` hold ids (S,) int64, features (S, F), centres and normals (S, 3),
+/// covariances (S, 3, 3) float32 and neighbours (S, K) int64; `last` may hold no segments.
+/// Returns (each segment's row in the last run or -1 (S,) int64, `layers` + 1 ascending
+/// row lists int64, the number of segments whose inputs or neighbour list changed).
+#[pyfunction]
+pub fn segconv_rerun<'py>(
+    py: Python<'py>,
+    last: &Bound<'py, PyDict>,
+    now: &Bound<'py, PyDict>,
+    layers: usize,
+) -> PyResult<RerunArrays<'py>> {
+    let (last, now) = (network_inputs(last, "last run's")?, network_inputs(now, "current")?);
+    let (f, k) = now.widths();
+    if !last.ids.as_array().is_empty() && last.widths() != (f, k) {
+        return Err(PyValueError::new_err(format!(
+            "the last run had {:?} features and neighbours per segment, now {:?}",
+            last.widths(),
+            (f, k)
+        )));
+    }
+    let (before, current) = (last.view()?, now.view()?);
+    let r = run(py, || rerun::rerun_rows(&before, &current, f, k, layers))?;
+    let rows = r.rows.into_iter().map(|v| Array1::from_vec(v).into_pyarray(py)).collect();
+    Ok((Array1::from_vec(r.previous).into_pyarray(py), rows, r.changed))
 }

@@ -83,15 +83,6 @@ class SegConvRuntime:
         return softmax(logits)
 
 
-def _distinct(ids: np.ndarray) -> bool:
-    """Whether no id repeats. Ids come ascending from QPOS: checking that is a pass,
-    where np.unique took most of a millisecond."""
-    if (ids[1:] > ids[:-1]).all():
-        return True
-    ordered = np.sort(ids)
-    return bool((ordered[1:] != ordered[:-1]).all())
-
-
 @dataclass
 class UpdateStats:
     segments: int
@@ -110,8 +101,15 @@ class IncrementalSegConv:
 
     def __init__(self, runtime: SegConvRuntime):
         self.runtime = runtime
-        self.ids = np.zeros(0, np.int64)
-        self.inputs: dict[str, np.ndarray] = {}
+        # The last run's inputs (ids and GEOMETRY_NAMES): none yet.
+        self.inputs: dict[str, np.ndarray] = {
+            "ids": np.zeros(0, np.int64),
+            "features": np.zeros((0, runtime.in_features), np.float32),
+            "centres": np.zeros((0, 3), np.float32),
+            "normals": np.zeros((0, 3), np.float32),
+            "covariances": np.zeros((0, 3, 3), np.float32),
+            "neighbours": np.zeros((0, runtime.k), np.int64),
+        }
         self.caches: list[np.ndarray] = []
         self.logits = np.zeros((0, 0), np.float32)
         self.last = UpdateStats(0, 0, 0)
@@ -121,38 +119,16 @@ class IncrementalSegConv:
         rt.check(inputs)
         ids = np.asarray(ids, np.int64)
         s = len(ids)
-        if ids.shape != (s,) or s != len(inputs["features"]) or not _distinct(ids):
-            raise ValueError("ids must be one distinct id per segment")
-        # Where each segment was in the last run (-1: new).
-        old = np.full(s, -1, np.int64)
-        if len(self.ids):
-            order = np.argsort(self.ids)
-            at = order[np.minimum(np.searchsorted(self.ids, ids, sorter=order), len(order) - 1)]
-            old = np.where(self.ids[at] == ids, at, -1)
-        known = old >= 0
-        kept = np.flatnonzero(known)
-
-        def differs(name: str) -> np.ndarray:
-            d = np.ones(s, bool)
-            if kept.size:
-                a, b = inputs[name][kept], self.inputs[name][old[kept]]
-                d[kept] = (a != b).reshape(len(kept), -1).any(axis=1)
-            return d
-
-        features_changed = differs("features")
-        geometry_changed = differs("centres") | differs("normals") | differs("covariances")
-        neighbours = np.asarray(inputs["neighbours"], np.int64)
-        lists_changed = np.ones(s, bool)
-        if kept.size:
-            now = ids[neighbours[kept]]
-            before = self.ids[self.inputs["neighbours"][old[kept]]]
-            lists_changed[kept] = (now != before).any(axis=1)
-
-        rows = [np.flatnonzero(features_changed)]
-        dirty = features_changed
-        for _ in range(rt.layers):
-            dirty = lists_changed | (dirty | geometry_changed)[neighbours].any(axis=1)
-            rows.append(np.flatnonzero(dirty))
+        if ids.shape != (s,) or s != len(inputs["features"]):
+            raise ValueError("ids must be one id per segment")
+        # The inputs as the network takes them, copied: they are the next update's "before".
+        now = {name: np.array(inputs[name], np.int64 if name == "neighbours" else np.float32, order="C")
+               for name in GEOMETRY_NAMES}  # fmt: skip
+        now["ids"] = np.array(ids, order="C")
+        # Each segment's row in the last run (-1: new) and the rows each layer re-runs,
+        # natively: as numpy passes it was a millisecond per key-frame. Repeated ids raise.
+        old, rows, changed = _core.segconv_rerun(self.inputs, now, rt.layers)
+        kept = np.flatnonzero(old >= 0)
 
         # Last run's values and logits by row, one gather each: a new segment's row holds
         # another's, but a new segment's features count as changed, so every layer
@@ -165,10 +141,8 @@ class IncrementalSegConv:
             caches = [np.zeros((s, rt.channels), np.float32) for _ in range(rt.layers)]
             logits = np.zeros((s, rt.config["num_classes"]), np.float32)
         if rows[-1].size:
-            new_logits, caches = rt.step(inputs, rows, caches)
+            new_logits, caches = rt.step(now, rows, caches)
             logits[rows[-1]] = new_logits
-        self.ids, self.caches, self.logits = ids.copy(), caches, logits
-        self.inputs = {name: np.array(inputs[name]) for name in GEOMETRY_NAMES}
-        self.inputs["neighbours"] = neighbours.copy()
-        self.last = UpdateStats(s, int((features_changed | geometry_changed | lists_changed).sum()), len(rows[-1]))
+        self.inputs, self.caches, self.logits = now, caches, logits
+        self.last = UpdateStats(s, changed, len(rows[-1]))
         return softmax(logits)

@@ -10,7 +10,8 @@
 //! - [`metrics`]: under- and over-segmentation errors against ground truth;
 //! - [`table`]: per-segment statistics and neighbours, the segment network's input
 //!   (`IncrementalQpos::table` builds it for a live map);
-//! - [`pair_features`]: the segment network's kernel inputs per segment and neighbour.
+//! - [`pair_features`]: the segment network's kernel inputs per segment and neighbour;
+//! - [`rerun`]: which segments an incremental run of the segment network recomputes.
 
 pub mod felzenszwalb;
 pub mod graph;
@@ -19,6 +20,7 @@ mod live;
 pub mod metrics;
 pub mod pair_features;
 pub mod qpos;
+pub mod rerun;
 pub mod stats;
 pub mod supervoxel;
 pub mod table;
