@@ -1,6 +1,7 @@
 """Whole-pipeline speed: a synthetic sequence (Kinect noise) mapped with the shipped LPN,
-per-stage median ms on key-frames and the end-to-end frame rate, with the LPN on every
-frame and on every 10th.
+per-stage median ms on key-frames, the key-frame's time without the LPN (integration,
+fusion, QPOS and SegConvNet; fusion and QPOS run side by side) and with it, and the
+end-to-end frame rate, with the LPN on every frame and on every 10th.
 
     python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480] [--segconv A.onnx B.onnx]
     (after `maturin develop --release`)
@@ -31,7 +32,7 @@ def main() -> None:
     if missing:
         parser.error(f"no such SegConvNet model: {', '.join(missing)}")
     stages = " ".join(f"{s:>9s}" for s in STAGES)
-    print(f"{'size':8s} {'key every':>9s} {stages} {'key total':>9s} {'fps':>6s}  segconv")
+    print(f"{'size':8s} {'key every':>9s} {stages} {'no LPN':>9s} {'key total':>9s} {'fps':>6s}  segconv")
     for size in args.sizes:
         w, h = (int(x) for x in size.split("x"))
         seq = SyntheticSequence(seed=7, frames=args.frames, width=w, height=h, sensor="kinect")
@@ -45,9 +46,12 @@ def main() -> None:
             keys = [r for r in mapper.timings if r["key_frame"]]
             medians = [np.median([r[s] for r in keys]) for s in STAGES]
             total = np.median([r["total"] for r in keys])
+            # The key-frame's time without the LPN: fusion and QPOS overlap, so this is
+            # less than the sum of the other stages.
+            native = np.median([r["total"] - r["lpn"] for r in keys])
             cells = " ".join(f"{m:9.1f}" for m in medians)
             name = Path(model).name if model else "shipped"
-            print(f"{size:8s} {key_every:9d} {cells} {total:9.1f} {fps:6.1f}  {name}")
+            print(f"{size:8s} {key_every:9d} {cells} {native:9.1f} {total:9.1f} {fps:6.1f}  {name}")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from semlaps import _core
 from semlaps.classes import nyu40_to_scannet20
-from semlaps.mapping import integrate_sequence
+from semlaps.mapping import integrate_sequence, oracle_labeller
 from semlaps.segments import map_segments
 from semlaps.synthetic import SyntheticSequence
 
@@ -199,6 +199,33 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     mb = _core.segmentation_metrics(batch, truth, classes)
     assert mi["use"] <= 1.1 * mb["use"] and mi["ose"] <= 1.1 * mb["ose"], (mi, mb)
     assert 0.75 * mb["mean_size"] <= mi["mean_size"] <= 1.25 * mb["mean_size"]
+
+
+def test_updating_while_fusing_equals_fusing_then_updating():
+    seq = SyntheticSequence(seed=3, frames=13, width=160, height=120, sensor="kinect", kind="office")
+    one, two = _core.VoxelMap(), _core.VoxelMap()
+    q_one, q_two = _core.IncrementalQpos(expected_size=20.0), _core.IncrementalQpos(expected_size=20.0)
+    for i in range(0, len(seq), 3):
+        f = seq[i]
+        rev = one.revision
+        blocks = one.integrate(f.depth, f.intrinsics, f.pose, f.color)["blocks"]
+        two.integrate(f.depth, f.intrinsics, f.pose, f.color)
+        probs = oracle_labeller(f)
+        fused = one.fuse(probs, f.depth, f.intrinsics, f.pose, 0.05, blocks=blocks)
+        changes = q_one.update_map(one, rev)
+        ch, fu = q_two.update_map_and_fuse(two, rev, probs, f.depth, f.intrinsics, f.pose, 0.05, blocks=blocks)
+        assert ch["ms"] > 0 and fu["ms"] > 0
+        assert all(np.array_equal(changes[key], ch[key]) for key in changes)
+        assert fused["voxels"] == fu["voxels"] > 0 and np.array_equal(fused["blocks"], fu["blocks"])
+    assert all(np.array_equal(a, b) for a, b in zip(q_one.assignments(), q_two.assignments(), strict=True))
+    s1, s2 = one.surface(), two.surface()
+    assert np.array_equal(s1["probs"], s2["probs"]) and np.array_equal(s1["voxels"], s2["voxels"])
+    # Probabilities fusion refuses are refused before the segments change.
+    elements, revision = q_two.element_count, two.revision
+    f = seq[12]
+    with pytest.raises(ValueError, match="classes"):
+        q_two.update_map_and_fuse(two, 0, probs[..., :5].copy(), f.depth, f.intrinsics, f.pose)
+    assert (q_two.element_count, q_two.updates, two.revision) == (elements, q_one.updates, revision)
 
 
 def test_segment_snapshot_reads_its_voxels_lazily_and_refuses_once_stale():

@@ -132,6 +132,18 @@ class IncrementalQpos:
         normals: NDArray[np.float32],
     ) -> dict[str, NDArray[np.uint32]]: ...
     def update_map(self, map: VoxelMap, since: int, min_weight: float = 2.0) -> dict[str, NDArray[np.uint32]]: ...
+    def update_map_and_fuse(
+        self,
+        map: VoxelMap,
+        since: int,
+        probs: NDArray[np.float32],
+        depth: NDArray[np.float32],
+        intrinsics: NDArray[np.float64],
+        pose: NDArray[np.float64],
+        tolerance: float = 0.05,
+        blocks: NDArray[np.int32] | None = None,
+        min_weight: float = 2.0,
+    ) -> tuple[dict[str, Any], dict[str, Any]]: ...
     def table(self, map: VoxelMap, k: int = 64) -> dict[str, NDArray[Any]]: ...
     def assignments(self, sort: bool = True) -> tuple[NDArray[np.int64], NDArray[np.uint32]]: ...
 

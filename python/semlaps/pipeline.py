@@ -130,7 +130,7 @@ class Mapper:
         key = self._frames % cfg.key_every == 0
         self._frames += 1
         ms = dict.fromkeys(STAGES, 0.0)
-        t = time.perf_counter()
+        t = start = time.perf_counter()
         integrated = self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
         ms["integrate"] = _since(t)
         labels = None
@@ -143,22 +143,25 @@ class Mapper:
                 probs = oracle_labeller(frame)
                 labels = frame.labels
             ms["lpn"] = _since(t)
-            t = time.perf_counter()
-            self.map.fuse(
-                probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance, blocks=integrated["blocks"]
-            )
-            ms["fusion"] = _since(t)
+            fusion = (probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance)
             if self.segments is not None:
-                t = time.perf_counter()
-                self.segments.update_map(self.map, self._qpos_revision, min_weight=cfg.mesh_min_weight)
+                # The segments read only geometry: they update while the labels fuse.
+                changes, fused = self.segments.update_map_and_fuse(
+                    self.map, self._qpos_revision, *fusion, blocks=integrated["blocks"], min_weight=cfg.mesh_min_weight
+                )
                 self._qpos_revision = self.map.revision
-                ms["qpos"] = _since(t)
+                ms["fusion"], ms["qpos"] = fused["ms"], changes["ms"]
+            else:
+                t = time.perf_counter()
+                self.map.fuse(*fusion, blocks=integrated["blocks"])
+                ms["fusion"] = _since(t)
             if self.refiner is not None and self._key_frames % cfg.segconv_every == 0:
                 t = time.perf_counter()
                 self.refine()
                 ms["segconv"] = _since(t)
             self._key_frames += 1
-        ms["total"] = sum(ms[s] for s in STAGES)
+        # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
+        ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
         return FrameResult(frame.index, key, labels, ms)
 

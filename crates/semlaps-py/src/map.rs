@@ -32,6 +32,55 @@ fn rows<'py, T: numpy::Element, const N: usize>(py: Python<'py>, v: Vec<[T; N]>)
     Ok(Array2::from_shape_vec((n, N), v.into_iter().flatten().collect()).map_err(shape_err)?.into_pyarray(py))
 }
 
+/// `VoxelMap.fuse`'s arguments, read from numpy.
+pub(crate) struct FusionArgs<'a> {
+    probs: Cow<'a, [f32]>,
+    /// (height, width, classes) of `probs`.
+    shape: (usize, usize, usize),
+    pub(crate) depth: Cow<'a, [f32]>,
+    pub(crate) k: semlaps_core::camera::Intrinsics,
+    pub(crate) pose: semlaps_core::camera::Pose,
+    pub(crate) tolerance: f32,
+    pub(crate) blocks: Option<Vec<semlaps_core::map::BlockKey>>,
+}
+
+impl<'a> FusionArgs<'a> {
+    pub(crate) fn new(
+        probs: &'a PyReadonlyArray3<'_, f32>,
+        depth: &'a PyReadonlyArray2<'_, f32>,
+        intrinsics: &PyReadonlyArray2<'_, f64>,
+        pose: &PyReadonlyArray2<'_, f64>,
+        tolerance: f32,
+        blocks: Option<&PyReadonlyArray2<'_, i32>>,
+    ) -> PyResult<Self> {
+        let (p, d) = (probs.as_array(), depth.as_array());
+        let (h, w) = (d.shape()[0], d.shape()[1]);
+        Ok(FusionArgs {
+            shape: (p.shape()[0], p.shape()[1], p.shape()[2]),
+            probs: contiguous(&p),
+            depth: contiguous(&d),
+            k: crate::intrinsics(intrinsics, w, h)?,
+            pose: pose_from_matrix(&matrix4(pose, "pose")?).map_err(to_py_err)?,
+            tolerance,
+            blocks: blocks.map(crate::block_keys).transpose()?,
+        })
+    }
+
+    pub(crate) fn image(&self) -> ProbabilityImage<'_> {
+        let (height, width, classes) = self.shape;
+        ProbabilityImage { data: &self.probs, width, height, classes }
+    }
+}
+
+/// What `VoxelMap.fuse` returns.
+pub(crate) fn fuse_dict<'py>(py: Python<'py>, up: semlaps_core::map::FuseUpdate) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("revision", up.revision)?;
+    out.set_item("voxels", up.voxels)?;
+    out.set_item("blocks", rows(py, up.blocks)?)?;
+    Ok(out)
+}
+
 fn mesh_dict<'py>(py: Python<'py>, mesh: TriMesh) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("vertices", rows(py, mesh.vertices)?)?;
@@ -175,25 +224,13 @@ impl VoxelMap {
         tolerance: f32,
         blocks: Option<PyReadonlyArray2<'py, i32>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let keys = blocks.as_ref().map(crate::block_keys).transpose()?;
-        let p = probs.as_array();
-        let d = depth.as_array();
-        let (h, w) = (d.shape()[0], d.shape()[1]);
-        let k = crate::intrinsics(&intrinsics, w, h)?;
-        let pose = pose_from_matrix(&matrix4(&pose, "pose")?).map_err(to_py_err)?;
-        let (ph, pw, pc) = (p.shape()[0], p.shape()[1], p.shape()[2]);
-        let data = contiguous(&p);
-        let depth = contiguous(&d);
+        let args = FusionArgs::new(&probs, &depth, &intrinsics, &pose, tolerance, blocks.as_ref())?;
         let map = &mut self.map;
         let up = run(py, || {
-            let img = ProbabilityImage { data: &data, width: pw, height: ph, classes: pc };
-            map.fuse_in(&img, &depth, &k, &pose, tolerance, keys.as_deref())
+            let (img, k, pose) = (args.image(), args.k, args.pose);
+            map.fuse_in(&img, &args.depth, &k, &pose, args.tolerance, args.blocks.as_deref())
         })?;
-        let out = PyDict::new(py);
-        out.set_item("revision", up.revision)?;
-        out.set_item("voxels", up.voxels)?;
-        out.set_item("blocks", rows(py, up.blocks)?)?;
-        Ok(out)
+        fuse_dict(py, up)
     }
 
     /// Surface voxels (one layer at each zero crossing of the TSDF) with at least

@@ -1,7 +1,7 @@
 //! Over-segmentation functions (QPOS, Felzenszwalb) and their metrics.
 
 use numpy::ndarray::{Array1, Array2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -388,6 +388,47 @@ impl IncrementalQpos {
         let vmap = &map.map;
         let ch = run(py, || inner.update_from_map(vmap, since, min_weight))?;
         changes_dict(py, ch)
+    }
+
+    /// A key-frame's native work in one call: `map.fuse(probs, depth, intrinsics, pose,
+    /// tolerance, blocks)` and `update_map(map, since, min_weight)`, the segments updating
+    /// while the labels fuse (segments read only geometry): the same result as the two
+    /// calls, sooner. Inputs `fuse` would refuse are refused before anything changes.
+    /// Returns (the changes as `update_map` gives them, the dict `fuse` returns), each
+    /// with "ms": how long it took (they overlap).
+    #[pyo3(signature = (map, since, probs, depth, intrinsics, pose, tolerance=0.05, blocks=None, min_weight=2.0))]
+    #[allow(clippy::too_many_arguments)]
+    fn update_map_and_fuse<'py>(
+        &mut self,
+        py: Python<'py>,
+        mut map: PyRefMut<'py, crate::map::VoxelMap>,
+        since: u64,
+        probs: PyReadonlyArray3<'py, f32>,
+        depth: PyReadonlyArray2<'py, f32>,
+        intrinsics: PyReadonlyArray2<'py, f64>,
+        pose: PyReadonlyArray2<'py, f64>,
+        tolerance: f32,
+        blocks: Option<PyReadonlyArray2<'py, i32>>,
+        min_weight: f32,
+    ) -> PyResult<(Bound<'py, PyDict>, Bound<'py, PyDict>)> {
+        let args = crate::map::FusionArgs::new(&probs, &depth, &intrinsics, &pose, tolerance, blocks.as_ref())?;
+        let (inner, vmap) = (&mut self.inner, &mut map.map);
+        let (changes, fused, times) = run(py, || {
+            let img = args.image();
+            let fusion = incremental::Fusion {
+                probs: &img,
+                depth: &args.depth,
+                intrinsics: &args.k,
+                pose: &args.pose,
+                tolerance: args.tolerance,
+                blocks: args.blocks.as_deref(),
+            };
+            inner.update_from_map_and_fuse(vmap, since, min_weight, &fusion)
+        })?;
+        let (changes, fused) = (changes_dict(py, changes)?, crate::map::fuse_dict(py, fused)?);
+        changes.set_item("ms", times.segments.as_secs_f64() * 1e3)?;
+        fused.set_item("ms", times.fusion.as_secs_f64() * 1e3)?;
+        Ok((changes, fused))
     }
 
     /// The segment table of the live map `map` (the one this QPOS follows): `ids` (S,)

@@ -279,6 +279,12 @@ impl VoxelMap {
         tolerance: f32,
         blocks: Option<&[BlockKey]>,
     ) -> Result<FuseUpdate> {
+        self.check_fusion(probs, depth, k, tolerance)?;
+        Ok(self.fuse_checked(probs, depth, k, pose, tolerance, blocks))
+    }
+
+    /// The checks of `fuse_in`: whether it would refuse these inputs (changing nothing).
+    pub fn check_fusion(&self, probs: &ProbabilityImage, depth: &[f32], k: &Intrinsics, tolerance: f32) -> Result<()> {
         k.validate()?;
         let c = self.config.num_classes;
         let (w, h) = (k.width, k.height);
@@ -310,6 +316,22 @@ impl VoxelMap {
         if !depth.iter().any(|&d| valid(d)) {
             return Err(Error::invalid(format!("depth frame has no valid pixel in [{dmin}, {dmax}] m")));
         }
+        Ok(())
+    }
+
+    /// `fuse_in` on inputs that passed `check_fusion`.
+    pub(crate) fn fuse_checked(
+        &mut self,
+        probs: &ProbabilityImage,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &Pose,
+        tolerance: f32,
+        blocks: Option<&[BlockKey]>,
+    ) -> FuseUpdate {
+        let c = self.config.num_classes;
+        let (w, h) = (k.width, k.height);
+        let valid = |d: f32| self.config.valid_depth(d);
         let in_view;
         let keys = match blocks {
             Some(b) => b,
@@ -382,11 +404,11 @@ impl VoxelMap {
         for &(i, _) in &results {
             self.revisions[i] = revision;
         }
-        Ok(FuseUpdate {
+        FuseUpdate {
             revision,
             voxels: results.iter().map(|r| r.1).sum(),
             blocks: results.into_iter().map(|r| self.keys[r.0]).collect(),
-        })
+        }
     }
 
     /// Fused probabilities of voxel `v` (the uniform prior if never labelled) and its

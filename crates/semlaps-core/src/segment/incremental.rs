@@ -26,7 +26,10 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{prefetch_lines, BlockSurface, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::camera::{Intrinsics, Pose};
+use crate::map::{
+    prefetch_lines, BlockSurface, FuseUpdate, ProbabilityImage, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
+};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -284,6 +287,46 @@ impl Touched {
             *a = 0;
         }
     }
+}
+
+/// The part of a map that `IncrementalQpos::update_from_map` reads: the surface (centres
+/// and normals) of the blocks changed after a revision, and of the blocks around them,
+/// whose normals and crossings a change reaches.
+pub struct MapSurface {
+    blocks: Vec<BlockSurface>,
+}
+
+impl MapSurface {
+    /// The surface voxels with at least `min_weight` of the blocks changed after `since`
+    /// and of their face neighbours.
+    pub fn read(map: &VoxelMap, since: u64, min_weight: f32) -> Result<MapSurface> {
+        if !(min_weight.is_finite() && min_weight >= 0.0) {
+            return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
+        }
+        let blocks = map.changed_blocks_and_neighbours(since);
+        // Every block listed is allocated in the map, so each comes back, and the map's
+        // surface is valid input (finite, in voxel order, each voxel once).
+        Ok(MapSurface { blocks: map.block_surfaces_in(min_weight, &blocks) })
+    }
+}
+
+/// The arguments of `VoxelMap::fuse_in`, for `IncrementalQpos::update_from_map_and_fuse`.
+pub struct Fusion<'a> {
+    pub probs: &'a ProbabilityImage<'a>,
+    pub depth: &'a [f32],
+    pub intrinsics: &'a Intrinsics,
+    pub pose: &'a Pose,
+    pub tolerance: f32,
+    pub blocks: Option<&'a [BlockKey]>,
+}
+
+/// How long the parts of `IncrementalQpos::update_from_map_and_fuse` took: the segment
+/// update (reading the surface included) and fusion, which overlap, and the whole.
+#[derive(Clone, Copy, Debug)]
+pub struct KeyFrameTimes {
+    pub segments: std::time::Duration,
+    pub fusion: std::time::Duration,
+    pub total: std::time::Duration,
 }
 
 /// What an update did to the segments.
@@ -625,13 +668,45 @@ impl IncrementalQpos {
     /// `since` (and of the blocks around them, whose normals and crossings a change reaches)
     /// with at least `min_weight`. The same as `update` with those inputs.
     pub fn update_from_map(&mut self, map: &VoxelMap, since: u64, min_weight: f32) -> Result<SegmentChanges> {
-        if !(min_weight.is_finite() && min_weight >= 0.0) {
-            return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
-        }
-        let blocks = map.changed_blocks_and_neighbours(since);
-        // Every block listed is allocated in the map, so each comes back, and the map's
-        // surface is valid input (finite, in voxel order, each voxel once).
-        self.apply(&map.block_surfaces_in(min_weight, &blocks))
+        let surface = MapSurface::read(map, since, min_weight)?;
+        self.update_from_surface(&surface)
+    }
+
+    /// A key-frame's native work: `update_from_map` and then `map.fuse_in` with `fusion`,
+    /// but once the surface is read, the segments update while the labels fuse (the
+    /// segments read only geometry, fusion writes only labels): the same result, sooner
+    /// on several cores. Also returns how long each took. Inputs fusion would refuse
+    /// are refused first, and then nothing changes.
+    pub fn update_from_map_and_fuse(
+        &mut self,
+        map: &mut VoxelMap,
+        since: u64,
+        min_weight: f32,
+        fusion: &Fusion,
+    ) -> Result<(SegmentChanges, FuseUpdate, KeyFrameTimes)> {
+        map.check_fusion(fusion.probs, fusion.depth, fusion.intrinsics, fusion.tolerance)?;
+        let start = std::time::Instant::now();
+        let surface = MapSurface::read(map, since, min_weight)?;
+        let read = start.elapsed();
+        let ((changes, segments), (fused, fusing)) = rayon::join(
+            || {
+                let t = std::time::Instant::now();
+                (self.update_from_surface(&surface), read + t.elapsed())
+            },
+            || {
+                let t = std::time::Instant::now();
+                let f = fusion;
+                (map.fuse_checked(f.probs, f.depth, f.intrinsics, f.pose, f.tolerance, f.blocks), t.elapsed())
+            },
+        );
+        Ok((changes?, fused, KeyFrameTimes { segments, fusion: fusing, total: start.elapsed() }))
+    }
+
+    /// The second half of `update_from_map`, from the surface it reads: the map itself is
+    /// not needed, so it may change meanwhile (e.g. take a key-frame's labels, which the
+    /// segments do not depend on).
+    pub fn update_from_surface(&mut self, surface: &MapSurface) -> Result<SegmentChanges> {
+        self.apply(&surface.blocks)
     }
 
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
@@ -983,6 +1058,52 @@ impl IncrementalQpos {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fusing_alongside_the_update_equals_fusing_then_updating() {
+        use crate::camera::Intrinsics;
+        use crate::map::MapConfig;
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        let scene = Scene::generate(5, &SceneConfig::default());
+        let k = Intrinsics::scannet_like(80, 60);
+        let cfg = QposConfig { expected_size: 20.0, ..Default::default() };
+        let (mut map_a, mut map_b) =
+            (VoxelMap::new(MapConfig::default()).unwrap(), VoxelMap::new(MapConfig::default()).unwrap());
+        let (mut qa, mut qb) =
+            (IncrementalQpos::new(cfg.clone(), 9.0).unwrap(), IncrementalQpos::new(cfg, 9.0).unwrap());
+        let mut since = 0;
+        for (i, pose) in trajectory::walk(&scene, 40, &Default::default()).iter().enumerate().step_by(4) {
+            let r = render::render(&scene, &k, pose);
+            let blocks = map_a.integrate(&r.depth, Some(&r.color), &k, pose).unwrap().blocks;
+            map_b.integrate(&r.depth, Some(&r.color), &k, pose).unwrap();
+            let probs: Vec<f32> = (0..80 * 60 * 21).map(|j| ((j * 7 + i) % 11) as f32 + 0.5).collect();
+            let img = ProbabilityImage { data: &probs, width: 80, height: 60, classes: 21 };
+            let fa = map_a.fuse_in(&img, &r.depth, &k, pose, 0.05, Some(&blocks)).unwrap();
+            let ca = qa.update_from_map(&map_a, since, 1.0).unwrap();
+            let fusion =
+                Fusion { probs: &img, depth: &r.depth, intrinsics: &k, pose, tolerance: 0.05, blocks: Some(&blocks) };
+            let (cb, fb, _) = qb.update_from_map_and_fuse(&mut map_b, since, 1.0, &fusion).unwrap();
+            assert_eq!((ca, fa.voxels, fa.blocks, fa.revision), (cb, fb.voxels, fb.blocks, fb.revision));
+            since = map_a.revision();
+        }
+        assert!(qa.segment_count() > 20);
+        assert_eq!(qa.assignments(true), qb.assignments(true));
+        let (sa, sb) = (map_a.surface(1.0, 0), map_b.surface(1.0, 0));
+        assert!(sa.probs == sb.probs && sa.voxels == sb.voxels && !sa.voxels.is_empty());
+
+        // Inputs fusion refuses are refused before anything changes.
+        let pose = trajectory::walk(&scene, 40, &Default::default())[39];
+        let r = render::render(&scene, &k, &pose);
+        map_b.integrate(&r.depth, None, &k, &pose).unwrap();
+        let (revision, updates) = (map_b.revision(), qb.updates());
+        let few = vec![0.5f32; 80 * 60 * 3];
+        let img = ProbabilityImage { data: &few, width: 80, height: 60, classes: 3 };
+        let fusion =
+            Fusion { probs: &img, depth: &r.depth, intrinsics: &k, pose: &pose, tolerance: 0.05, blocks: None };
+        let err = qb.update_from_map_and_fuse(&mut map_b, since, 1.0, &fusion).unwrap_err();
+        assert!(err.to_string().contains("classes"), "{err}");
+        assert_eq!((map_b.revision(), qb.updates()), (revision, updates));
+    }
 
     fn plane(xs: std::ops::Range<i64>) -> (Vec<Voxel>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
         let vox: Vec<Voxel> = xs.flat_map(|x| (0..16i64).map(move |y| [x, y, 0])).collect();
