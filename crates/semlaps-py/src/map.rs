@@ -10,7 +10,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use semlaps_core::camera::pose_from_matrix;
-use semlaps_core::map::{persist, MapConfig, ProbabilityImage, VoxelMap as CoreVoxelMap};
+use semlaps_core::map::{persist, Fusion, MapConfig, ProbabilityImage, VoxelMap as CoreVoxelMap};
 use semlaps_core::mesh::TriMesh;
 
 use crate::{matrix4, run, to_py_err};
@@ -37,11 +37,11 @@ pub(crate) struct FusionArgs<'a> {
     probs: Cow<'a, [f32]>,
     /// (height, width, classes) of `probs`.
     shape: (usize, usize, usize),
-    pub(crate) depth: Cow<'a, [f32]>,
-    pub(crate) k: semlaps_core::camera::Intrinsics,
-    pub(crate) pose: semlaps_core::camera::Pose,
-    pub(crate) tolerance: f32,
-    pub(crate) blocks: Option<Vec<semlaps_core::map::BlockKey>>,
+    depth: Cow<'a, [f32]>,
+    k: semlaps_core::camera::Intrinsics,
+    pose: semlaps_core::camera::Pose,
+    tolerance: f32,
+    blocks: Option<Vec<semlaps_core::map::BlockKey>>,
 }
 
 impl<'a> FusionArgs<'a> {
@@ -66,9 +66,18 @@ impl<'a> FusionArgs<'a> {
         })
     }
 
-    pub(crate) fn image(&self) -> ProbabilityImage<'_> {
+    /// Calls `f` with these arguments as the core takes them.
+    pub(crate) fn with<R>(&self, f: impl FnOnce(&Fusion) -> R) -> R {
         let (height, width, classes) = self.shape;
-        ProbabilityImage { data: &self.probs, width, height, classes }
+        let probs = ProbabilityImage { data: &self.probs, width, height, classes };
+        f(&Fusion {
+            probs: &probs,
+            depth: &self.depth,
+            intrinsics: &self.k,
+            pose: &self.pose,
+            tolerance: self.tolerance,
+            blocks: self.blocks.as_deref(),
+        })
     }
 }
 
@@ -226,10 +235,7 @@ impl VoxelMap {
     ) -> PyResult<Bound<'py, PyDict>> {
         let args = FusionArgs::new(&probs, &depth, &intrinsics, &pose, tolerance, blocks.as_ref())?;
         let map = &mut self.map;
-        let up = run(py, || {
-            let (img, k, pose) = (args.image(), args.k, args.pose);
-            map.fuse_in(&img, &args.depth, &k, &pose, args.tolerance, args.blocks.as_deref())
-        })?;
+        let up = run(py, || args.with(|f| map.fuse_in(f.probs, f.depth, f.intrinsics, f.pose, f.tolerance, f.blocks)))?;
         fuse_dict(py, up)
     }
 

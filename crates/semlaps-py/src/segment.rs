@@ -413,18 +413,8 @@ impl IncrementalQpos {
     ) -> PyResult<(Bound<'py, PyDict>, Bound<'py, PyDict>)> {
         let args = crate::map::FusionArgs::new(&probs, &depth, &intrinsics, &pose, tolerance, blocks.as_ref())?;
         let (inner, vmap) = (&mut self.inner, &mut map.map);
-        let (changes, fused, times) = run(py, || {
-            let img = args.image();
-            let fusion = incremental::Fusion {
-                probs: &img,
-                depth: &args.depth,
-                intrinsics: &args.k,
-                pose: &args.pose,
-                tolerance: args.tolerance,
-                blocks: args.blocks.as_deref(),
-            };
-            inner.update_from_map_and_fuse(vmap, since, min_weight, &fusion)
-        })?;
+        let (changes, fused, times) =
+            run(py, || args.with(|fusion| inner.update_from_map_and_fuse(vmap, since, min_weight, fusion)))?;
         let (changes, fused) = (changes_dict(py, changes)?, crate::map::fuse_dict(py, fused)?);
         changes.set_item("ms", times.segments.as_secs_f64() * 1e3)?;
         fused.set_item("ms", times.fusion.as_secs_f64() * 1e3)?;

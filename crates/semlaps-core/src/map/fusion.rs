@@ -30,6 +30,17 @@ pub struct FuseUpdate {
     pub blocks: Vec<BlockKey>,
 }
 
+/// The arguments of `VoxelMap::fuse_in`, as one value (see there).
+#[derive(Clone, Copy)]
+pub struct Fusion<'a> {
+    pub probs: &'a ProbabilityImage<'a>,
+    pub depth: &'a [f32],
+    pub intrinsics: &'a Intrinsics,
+    pub pose: &'a Pose,
+    pub tolerance: f32,
+    pub blocks: Option<&'a [BlockKey]>,
+}
+
 /// A frame's class probabilities: `classes` values per pixel, row-major.
 pub struct ProbabilityImage<'a> {
     pub data: &'a [f32],
@@ -279,12 +290,14 @@ impl VoxelMap {
         tolerance: f32,
         blocks: Option<&[BlockKey]>,
     ) -> Result<FuseUpdate> {
-        self.check_fusion(probs, depth, k, tolerance)?;
-        Ok(self.fuse_checked(probs, depth, k, pose, tolerance, blocks))
+        let fusion = Fusion { probs, depth, intrinsics: k, pose, tolerance, blocks };
+        self.check_fusion(&fusion)?;
+        Ok(self.fuse_checked(&fusion))
     }
 
     /// The checks of `fuse_in`: whether it would refuse these inputs (changing nothing).
-    pub fn check_fusion(&self, probs: &ProbabilityImage, depth: &[f32], k: &Intrinsics, tolerance: f32) -> Result<()> {
+    pub fn check_fusion(&self, fusion: &Fusion) -> Result<()> {
+        let Fusion { probs, depth, intrinsics: k, tolerance, .. } = *fusion;
         k.validate()?;
         let c = self.config.num_classes;
         let (w, h) = (k.width, k.height);
@@ -320,15 +333,8 @@ impl VoxelMap {
     }
 
     /// `fuse_in` on inputs that passed `check_fusion`.
-    pub(crate) fn fuse_checked(
-        &mut self,
-        probs: &ProbabilityImage,
-        depth: &[f32],
-        k: &Intrinsics,
-        pose: &Pose,
-        tolerance: f32,
-        blocks: Option<&[BlockKey]>,
-    ) -> FuseUpdate {
+    pub(crate) fn fuse_checked(&mut self, fusion: &Fusion) -> FuseUpdate {
+        let Fusion { probs, depth, intrinsics: k, pose, tolerance, blocks } = *fusion;
         let c = self.config.num_classes;
         let (w, h) = (k.width, k.height);
         let valid = |d: f32| self.config.valid_depth(d);

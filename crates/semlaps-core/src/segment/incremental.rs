@@ -26,10 +26,7 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::camera::{Intrinsics, Pose};
-use crate::map::{
-    prefetch_lines, BlockSurface, FuseUpdate, ProbabilityImage, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
-};
+use crate::map::{prefetch_lines, BlockSurface, FuseUpdate, Fusion, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -308,16 +305,6 @@ impl MapSurface {
         // surface is valid input (finite, in voxel order, each voxel once).
         Ok(MapSurface { blocks: map.block_surfaces_in(min_weight, &blocks) })
     }
-}
-
-/// The arguments of `VoxelMap::fuse_in`, for `IncrementalQpos::update_from_map_and_fuse`.
-pub struct Fusion<'a> {
-    pub probs: &'a ProbabilityImage<'a>,
-    pub depth: &'a [f32],
-    pub intrinsics: &'a Intrinsics,
-    pub pose: &'a Pose,
-    pub tolerance: f32,
-    pub blocks: Option<&'a [BlockKey]>,
 }
 
 /// How long the parts of `IncrementalQpos::update_from_map_and_fuse` took: the segment
@@ -684,7 +671,7 @@ impl IncrementalQpos {
         min_weight: f32,
         fusion: &Fusion,
     ) -> Result<(SegmentChanges, FuseUpdate, KeyFrameTimes)> {
-        map.check_fusion(fusion.probs, fusion.depth, fusion.intrinsics, fusion.tolerance)?;
+        map.check_fusion(fusion)?;
         let start = std::time::Instant::now();
         let surface = MapSurface::read(map, since, min_weight)?;
         let read = start.elapsed();
@@ -695,8 +682,7 @@ impl IncrementalQpos {
             },
             || {
                 let t = std::time::Instant::now();
-                let f = fusion;
-                (map.fuse_checked(f.probs, f.depth, f.intrinsics, f.pose, f.tolerance, f.blocks), t.elapsed())
+                (map.fuse_checked(fusion), t.elapsed())
             },
         );
         Ok((changes?, fused, KeyFrameTimes { segments, fusion: fusing, total: start.elapsed() }))
@@ -1062,7 +1048,7 @@ mod tests {
     #[test]
     fn fusing_alongside_the_update_equals_fusing_then_updating() {
         use crate::camera::Intrinsics;
-        use crate::map::MapConfig;
+        use crate::map::{MapConfig, ProbabilityImage};
         use crate::synthetic::{render, trajectory, Scene, SceneConfig};
         let scene = Scene::generate(5, &SceneConfig::default());
         let k = Intrinsics::scannet_like(80, 60);

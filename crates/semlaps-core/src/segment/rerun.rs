@@ -139,6 +139,7 @@ mod tests {
     use super::*;
 
     /// Five segments on a line, each with its two nearest as neighbours (self first).
+    #[derive(Default)]
     struct Owned {
         ids: Vec<i64>,
         features: Vec<f32>,
@@ -186,14 +187,7 @@ mod tests {
         assert_eq!((rows(&same), same.changed), (vec![vec![]; 4], 0));
 
         // The first run computes everything.
-        let empty = Owned {
-            ids: vec![],
-            features: vec![],
-            centres: vec![],
-            normals: vec![],
-            covariances: vec![],
-            neighbours: vec![],
-        };
+        let empty = Owned::default();
         let first = rerun_rows(&empty.view(), &before.view(), 2, 2, 2).unwrap();
         assert_eq!(rows(&first), vec![vec![0, 1, 2, 3, 4]; 3]);
 
@@ -226,14 +220,7 @@ mod tests {
         // Segment 12 went away, 20 is new, and the others come in another order with the
         // same inputs; the neighbour lists name the same segments as before where they can.
         let order = [4usize, 3, 0, 1]; // ids 14, 13, 10, 11
-        let mut now = Owned {
-            ids: vec![],
-            features: vec![],
-            centres: vec![],
-            normals: vec![],
-            covariances: vec![],
-            neighbours: vec![],
-        };
+        let mut now = Owned::default();
         for &p in &order {
             now.ids.push(before.ids[p]);
             now.features.extend(&before.features[p * 2..p * 2 + 2]);
