@@ -230,14 +230,15 @@ def _knn(centres, k):
     return np.argsort(d, axis=1, kind="stable")[:, :k]
 
 
-def test_incremental_inference_equals_a_full_run_and_recomputes_only_what_changed(tmp_path):
+@pytest.mark.parametrize("channels", [64, 16])
+def test_incremental_inference_equals_a_full_run_and_recomputes_only_what_changed(tmp_path, channels):
     import numpy as np
 
     from semlaps.models.segconv import export_onnx
     from semlaps.runtime.segconv import IncrementalSegConv, SegConvRuntime
 
     torch.manual_seed(0)
-    export_onnx(SegConvNet().eval(), tmp_path / "m.onnx", k=8)
+    export_onnx(SegConvNet(SegConvConfig(channels=channels)).eval(), tmp_path / "m.onnx", k=8)
     rt = SegConvRuntime(tmp_path / "m.onnx")
     x = _inputs(400, 8, seed=1)
     x["centres"] *= 5  # a sparser scene: neighbourhoods stay local

@@ -151,7 +151,8 @@ class SegConvNet(nn.Module):
         cin = cfg.in_features if cfg.geometric_inputs else cfg.num_classes
         layers, c = [], cin
         for _ in range(cfg.layers):
-            layers.append(SegConv(c, cfg.channels, cfg.kernel_inputs, cfg.kernel_weights))
+            # Values and outputs share the width: the runtime caches the values (S, channels).
+            layers.append(SegConv(c, cfg.channels, cfg.kernel_inputs, cfg.kernel_weights, hidden=cfg.channels))
             c = cfg.channels
         self.layers = nn.ModuleList(layers)
         # The classifier also sees the segment's own inputs, and fusion's log-probabilities
