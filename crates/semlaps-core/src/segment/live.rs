@@ -8,7 +8,7 @@ use rustc_hash::FxHashSet;
 
 use super::incremental::IncrementalQpos;
 use super::table::{NearestSearch, SegmentTable};
-use crate::map::VoxelMap;
+use crate::map::{prefetch, Block, LabelStore, VoxelMap};
 use crate::spatial::distance2;
 use crate::{Error, Result};
 
@@ -112,29 +112,11 @@ impl IncrementalQpos {
         };
         let rows: Vec<(bool, MapMeans)> = ids
             .par_iter()
-            .map(|&id| {
+            .map_init(Vec::new, |voxels, &id| {
                 if let Some(row) = cached(id) {
                     return (true, row);
                 }
-                let mut colour = [0.0f64; 3];
-                let mut probs = vec![0.0f64; c];
-                let mut n = 0usize;
-                for (key, voxels) in self.members(id) {
-                    let b = map.block(&key);
-                    for i in voxels {
-                        n += 1;
-                        let Some(b) = b else { continue };
-                        for (acc, x) in colour.iter_mut().zip(b.color[i]) {
-                            *acc += x as f64;
-                        }
-                        match b.labels.as_ref().and_then(|l| l.get(i, c)) {
-                            Some((p, _)) => probs.iter_mut().zip(p).for_each(|(acc, &x)| *acc += x as f64),
-                            None => probs.iter_mut().for_each(|acc| *acc += 1.0 / c as f64),
-                        }
-                    }
-                }
-                let n = n.max(1) as f64;
-                (false, (colour.map(|x| x / n), probs.into_iter().map(|x| x / n).collect::<Vec<f64>>()))
+                (false, segment_means(map, self.members(id), voxels))
             })
             .collect();
         cache.map = Some((map.id(), map.revision()));
@@ -158,6 +140,56 @@ impl IncrementalQpos {
         t.knn = nearest_rows(&ids, &t.centroids, k, cache);
         Ok((ids, t))
     }
+}
+
+/// A segment's mean colour and probabilities over `members` (the uniform prior for voxels
+/// never labelled). The voxels lie scattered over the map, mostly out of the caches: their
+/// colours and label slots are requested first, then the probabilities the slots point
+/// to, and only then summed, so the misses overlap instead of queueing one by one.
+fn segment_means<'m, B, V>(map: &'m VoxelMap, members: B, voxels: &mut Vec<(&'m Block, usize)>) -> MapMeans
+where
+    B: Iterator<Item = ([i32; 3], V)>,
+    V: Iterator<Item = usize>,
+{
+    let c = map.config().num_classes;
+    voxels.clear();
+    let mut n = 0usize;
+    for (key, members) in members {
+        let block = map.block(&key);
+        for i in members {
+            n += 1;
+            if let Some(b) = block {
+                prefetch(&b.color[i]);
+                if let Some(l) = &b.labels {
+                    prefetch(&l.slot[i]);
+                }
+                voxels.push((b, i));
+            }
+        }
+    }
+    for &(b, i) in voxels.iter() {
+        if let Some(l) = &b.labels {
+            let s = l.slot[i];
+            if s != LabelStore::NONE {
+                prefetch(&l.probs[s as usize * c]);
+                prefetch(&l.probs[s as usize * c + c - 1]);
+            }
+        }
+    }
+    let mut colour = [0.0f64; 3];
+    let mut probs = vec![0.0f64; c];
+    for &(b, i) in voxels.iter() {
+        for (acc, x) in colour.iter_mut().zip(b.color[i]) {
+            *acc += x as f64;
+        }
+        match b.labels.as_ref().and_then(|l| l.get(i, c)) {
+            Some((p, _)) => probs.iter_mut().zip(p).for_each(|(acc, &x)| *acc += x as f64),
+            None => probs.iter_mut().for_each(|acc| *acc += 1.0 / c as f64),
+        }
+    }
+    // Voxels of blocks the map no longer holds count with nothing added, as before.
+    let n = n.max(1) as f64;
+    (colour.map(|x| x / n), probs.into_iter().map(|x| x / n).collect())
 }
 
 /// The k nearest segments of every row (as `table::nearest_segments`). A row is the
