@@ -121,6 +121,14 @@ impl<'a> PointGrid<'a> {
         (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
     }
 
+    /// The box of cells (lowest, highest) that holds the ball of squared radius `r2`
+    /// around `c`: a hair wider, so that rounding in the square root loses no point at
+    /// the edge.
+    fn cells_around(&self, c: &[f64; 3], r2: f64) -> ([usize; 3], [usize; 3]) {
+        let r = r2.max(0.0).sqrt() * (1.0 + 1e-12) + 1e-300;
+        (self.cell(&c.map(|x| x - r)), self.cell(&c.map(|x| x + r)))
+    }
+
     /// Calls `visit` with every point (position, index) in the cells `lo..=hi`.
     #[inline]
     fn each_in_cells(&self, lo: [usize; 3], hi: [usize; 3], mut visit: impl FnMut(&[f64; 3], u32)) {
@@ -139,15 +147,33 @@ impl<'a> PointGrid<'a> {
     pub fn within(&self, l: usize, r2: f64, found: &mut Vec<(f64, u32)>) {
         found.clear();
         let c = &self.points[l];
-        // A hair wider, so that rounding in the square root loses no point at the edge.
-        let r = r2.max(0.0).sqrt() * (1.0 + 1e-12) + 1e-300;
-        let (lo, hi) = (self.cell(&c.map(|x| x - r)), self.cell(&c.map(|x| x + r)));
+        let (lo, hi) = self.cells_around(c, r2);
         self.each_in_cells(lo, hi, |p, i| {
             let d = distance2(c, p);
             if d <= r2 && i != l as u32 {
                 found.push((d, i));
             }
         });
+    }
+
+    /// Whether some point lies within squared distance `r2` of `c` (any position).
+    pub fn any_within(&self, c: &[f64; 3], r2: f64) -> bool {
+        if self.points.is_empty() {
+            return false;
+        }
+        let (lo, hi) = self.cells_around(c, r2);
+        for z in lo[2]..=hi[2] {
+            for y in lo[1]..=hi[1] {
+                let (a, b) = (self.cell_index([lo[0], y, z]), self.cell_index([hi[0], y, z]));
+                if self.sorted[self.first[a] as usize..self.first[b + 1] as usize]
+                    .iter()
+                    .any(|(p, _)| distance2(c, p) <= r2)
+                {
+                    return true;
+                }
+            }
+        }
+        false
     }
 
     /// The `n` points other than `l` nearest to point `l` (fewer when there are not that
@@ -258,7 +284,18 @@ mod tests {
                     assert_eq!(found, inside, "side {side}, point {l}, r2 {r2}");
                 }
             }
+            // Any point within a radius of any position: off the points, on them, on a
+            // lattice point at exactly the radius (inclusive), and outside the grid.
+            let lattice = [0.25, 0.25, 0.25];
+            let queries = [[0.1, 0.7, 0.0], [1.0, 1.0, 0.0], [0.25, 0.25, 0.5], [-5.0, 0.0, 0.0], lattice];
+            for q in queries {
+                for r2 in [0.0, 0.0625, 0.0624, 0.3, 30.0] {
+                    let truth = points.iter().any(|p| distance2(&q, p) <= r2);
+                    assert_eq!(grid.any_within(&q, r2), truth, "side {side}, query {q:?}, r2 {r2}");
+                }
+            }
         }
+        assert!(!PointGrid::new(&[], 0.5).any_within(&[0.0; 3], 1.0));
         // No points, or one: nothing to find.
         let mut found = vec![(0.0, 0)];
         PointGrid::new(&points[..1], 0.5).nearest(0, 3, &mut found);

@@ -4,12 +4,11 @@
 //! no element graph, which makes it cheap enough for every key-frame.
 
 use rayon::prelude::*;
-use rustc_hash::FxHashSet;
 
 use super::incremental::IncrementalQpos;
 use super::table::{NearestSearch, SegmentTable};
 use crate::map::{prefetch, Block, LabelStore, VoxelMap};
-use crate::spatial::distance2;
+use crate::spatial::{distance2, PointGrid};
 use crate::{Error, Result};
 
 /// A segment's mean colour and mean class probabilities, read from the map.
@@ -48,39 +47,6 @@ impl TableCache {
     /// Rows of nearest segments the last table took from the cache.
     pub fn nearest_reused(&self) -> usize {
         self.nearest_reused
-    }
-}
-
-/// The cells (cubes of side `side`) that hold a centroid which appeared, moved or went
-/// away since the last table.
-struct ChangedCells {
-    side: f64,
-    cells: FxHashSet<[i64; 3]>,
-}
-
-impl ChangedCells {
-    fn cell(&self, p: [f64; 3]) -> [i64; 3] {
-        p.map(|x| (x / self.side).floor() as i64)
-    }
-
-    fn mark(&mut self, p: &[f64; 3]) {
-        let cell = self.cell(*p);
-        self.cells.insert(cell);
-    }
-
-    /// Whether a changed cell meets the ball of squared radius `r2` around `c`.
-    fn near(&self, c: &[f64; 3], r2: f64) -> bool {
-        if self.cells.is_empty() {
-            return false;
-        }
-        let r = r2.sqrt() * (1.0 + 1e-9) + 1e-12;
-        let (lo, hi) = (self.cell(c.map(|x| x - r)), self.cell(c.map(|x| x + r)));
-        let inside = |q: &[i64; 3]| (0..3).all(|a| lo[a] <= q[a] && q[a] <= hi[a]);
-        let boxed: i64 = (0..3).map(|a| hi[a] - lo[a] + 1).product();
-        if boxed as usize > self.cells.len() {
-            return self.cells.iter().any(inside);
-        }
-        (lo[0]..=hi[0]).any(|x| (lo[1]..=hi[1]).any(|y| (lo[2]..=hi[2]).any(|z| self.cells.contains(&[x, y, z]))))
     }
 }
 
@@ -201,26 +167,24 @@ where
 fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut TableCache) -> Vec<u32> {
     let last = |id: u32| cache.nearest.get(id as usize).and_then(|e| e.as_ref()).filter(|e| e.ids.len() == k);
     let mut row_of = vec![u32::MAX; cache.nearest.len()];
-    let side = if cache.reach > 0.0 { cache.reach.max(1e-6) } else { 1.0 };
-    let mut changed = ChangedCells { side, cells: Default::default() };
+    // Where centroids appeared, moved (both places) or went away since the last table.
+    let mut changed: Vec<[f64; 3]> = Vec::new();
     for (r, (&id, c)) in ids.iter().zip(centroids).enumerate() {
         if let Some(slot) = row_of.get_mut(id as usize) {
             *slot = r as u32;
         }
         match cache.nearest.get(id as usize).and_then(|e| e.as_ref()) {
             Some(e) if e.centroid == *c => {}
-            Some(e) => {
-                changed.mark(&e.centroid);
-                changed.mark(c);
-            }
-            None => changed.mark(c),
+            Some(e) => changed.extend([e.centroid, *c]),
+            None => changed.push(*c),
         }
     }
     for (id, e) in cache.nearest.iter().enumerate() {
         if let (Some(e), u32::MAX) = (e, row_of[id]) {
-            changed.mark(&e.centroid);
+            changed.push(e.centroid);
         }
     }
+    let changed = PointGrid::new(&changed, cache.reach);
     let search = NearestSearch::new(centroids, k, (cache.reach > 0.0).then_some(cache.reach));
     let mut rows = vec![0u32; ids.len() * k];
     let reused: Vec<bool> = rows
@@ -246,7 +210,7 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
                     }
                 }
             }
-            if e.centroid == *c && !changed.near(c, far) {
+            if e.centroid == *c && !changed.any_within(c, far) {
                 return true;
             }
             search.row(r, Some(far), found, row);
