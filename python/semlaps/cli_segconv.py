@@ -54,12 +54,14 @@ def cmd_train_segconv(args: argparse.Namespace) -> int:
     from .train.common import CheckpointError
     from .train.segconv import SegConvTrainOptions, train_segconv
 
-    if args.channels < 1:
-        raise CliError(f"--channels must be at least 1, got {args.channels}")
+    for name in ("channels", "kernel_weights"):
+        if getattr(args, name) < 1:
+            raise CliError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     options = SegConvTrainOptions(
         out=Path(args.out),
         model=SegConvConfig(
             channels=args.channels,
+            kernel_weights=args.kernel_weights,
             view_invariant=not args.no_view_invariant,
             directional_variances=not args.no_variances,
             geometric_inputs=not args.no_geometric_inputs,
@@ -145,6 +147,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--batch-size", type=int, default=12, help="scenes per step, over all processes (default 12)")
     p.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4)")
     p.add_argument("--channels", type=int, default=64, help="width of every layer (default 64)")
+    p.add_argument("--kernel-weights", type=int, default=8, help="M, the kernel's outputs per neighbour (default 8)")
     p.add_argument("--no-view-invariant", action="store_true", help="ablation: W sees only s_y - s_x")
     p.add_argument("--no-variances", action="store_true", help="ablation: drop the directional variances")
     p.add_argument("--no-geometric-inputs", action="store_true", help="ablation: class probabilities only")
