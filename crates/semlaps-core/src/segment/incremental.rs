@@ -754,22 +754,24 @@ impl IncrementalQpos {
         //    voxels. Every changed block updates its own elements, in parallel, and sums
         //    what that does to each of its segments; the sums are then applied to the
         //    segments one block after the other.
-        for (key, list) in incoming {
-            if !list.is_empty() && !self.block_index.contains_key(key) {
-                self.block_slot(*key); // a block with its first elements
-            }
+        // Each block's position in `incoming`, if it is there (by block slot); a block
+        // with its first elements gets a slot.
+        let mut found: Vec<(u32, usize)> = Vec::with_capacity(incoming.len());
+        for (p, (key, list)) in incoming.iter().enumerate() {
+            let b = if list.is_empty() { self.block_index.get(key).copied() } else { Some(self.block_slot(*key)) };
+            found.extend(b.map(|b| (b, p)));
         }
-        let mut at: FxHashMap<u32, usize> = FxHashMap::default();
-        for (p, (key, _)) in incoming.iter().enumerate() {
-            if let Some(&b) = self.block_index.get(key) {
-                at.insert(b, p);
-            }
+        let mut at = vec![usize::MAX; self.blocks.len()];
+        for (b, p) in found {
+            at[b as usize] = p;
         }
         let mut work: Vec<(u32, usize, &mut BlockElements)> = self
             .blocks
             .iter_mut()
+            .zip(at)
             .enumerate()
-            .filter_map(|(b, blk)| at.get(&(b as u32)).map(|&p| (b as u32, p, blk)))
+            .filter(|(_, (_, p))| *p != usize::MAX)
+            .map(|(b, (blk, p))| (b as u32, p, blk))
             .collect();
         work.sort_unstable_by_key(|w| w.1);
         let results: Vec<(u32, Vec<SegmentDelta>, Vec<SurfacePoint>)> = work
