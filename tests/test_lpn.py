@@ -316,3 +316,68 @@ def test_the_shipped_model_runs_on_the_real_hololens_sequence(hololens):
         assert pred.labels.shape == ds[i].depth.shape and pred.probs.shape == (240, 320, 21)
         np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-4)
     assert used[0] == 1 and max(used) == 3 and rt.resets == 0
+
+
+def test_one_pixel_depth_gaps_are_filled_for_the_network():
+    """The network's depth input: one-pixel gaps take their opposite neighbours' mean
+    (exact on a tilted plane), wider holes stay empty."""
+    from semlaps import _core
+
+    plane = 1.0 + 0.01 * np.arange(12, dtype=np.float32)[None, :] + 0.02 * np.arange(10, dtype=np.float32)[:, None]
+    holed = plane.copy()
+    holed[6, 1:-1] = 0.0  # a one-pixel line
+    holed[8, 3] = np.nan  # a dot
+    holed[1:4, 6:10] = 0.0  # a 4x3 hole
+    filled = _core.fill_thin_depth_holes(holed)
+    np.testing.assert_allclose(filled[6, 1:-1], plane[6, 1:-1], rtol=1e-6)
+    assert filled[8, 3] == pytest.approx(plane[8, 3])
+    assert np.all(filled[2, 7:9] == 0.0)  # the middle of the hole
+    with pytest.raises(TypeError):
+        _core.fill_thin_depth_holes(np.zeros((2, 3, 4), np.float32))
+
+
+def test_a_registration_moire_in_the_depth_leaves_the_prediction_as_it_was():
+    """Real sensors that register depth to colour (the HoloLens in ../shared) leave a
+    grid of one-pixel lines without depth. The runtime fills them, so the shipped model
+    labels such a frame as it labels the clean one (without the fill: a third of the pixels)."""
+    seq = SyntheticSequence(seed=7, frames=40, width=320, height=240, sensor="kinect", kind="office")
+    for i in range(0, 40, 8):
+        f = seq[i]
+        holed = f.depth.copy()
+        holed[2::5] = 0.0
+        holed[:, 3::7] = 0.0
+        clean = LPNRuntime(views=1).step(f.color, f.depth, f.intrinsics, f.pose, i).labels
+        moire = LPNRuntime(views=1).step(f.color, holed, f.intrinsics, f.pose, i).labels
+        assert (clean == moire).mean() > 0.85, i
+
+
+def test_the_shipped_model_sees_the_real_floor_as_floor(hololens):
+    """On the real HoloLens office the points at floor level (the most common height
+    below the median; the vertical is the world axis nearest the cameras' up) are
+    labelled floor far more often than before the runtime filled the depth's one-pixel
+    gaps (measured 0.32 against 0.09)."""
+    from semlaps.classes import CLASS_NAMES
+    from semlaps.datasets import open_dataset
+
+    ds = open_dataset(hololens)
+    frames = [ds[i] for i in range(0, len(ds), 10)]
+    up_seen = -np.mean([f.pose[:3, 1] for f in frames], axis=0)  # the camera's y axis points down
+    up = np.zeros(3)
+    up[np.argmax(np.abs(up_seen))] = np.sign(up_seen[np.argmax(np.abs(up_seen))])
+    heights = []
+    for f in frames:
+        h, w = f.depth.shape
+        v, u = np.mgrid[0:h, 0:w]
+        k, z = f.intrinsics, f.depth
+        cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=-1)
+        heights.append((cam @ f.pose[:3, :3].T + f.pose[:3, 3]) @ up)
+    valid = np.concatenate([hh[f.depth > 0] for hh, f in zip(heights, frames, strict=True)])
+    counts, edges = np.histogram(valid, bins=np.arange(np.percentile(valid, 1) - 0.2, np.median(valid), 0.02))
+    floor = edges[np.argmax(counts)] + 0.01
+    rt = LPNRuntime(views=1)
+    hits = np.zeros(len(CLASS_NAMES))
+    for f, hh in zip(frames, heights, strict=True):
+        at_floor = (f.depth > 0) & (np.abs(hh - floor) < 0.08)
+        hits += np.bincount(rt(f).labels[at_floor], minlength=len(CLASS_NAMES))
+    share = hits / hits.sum()
+    assert share[CLASS_NAMES.index("floor")] > 0.25, dict(zip(CLASS_NAMES, share.round(3), strict=True))

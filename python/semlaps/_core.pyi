@@ -16,6 +16,7 @@ __all__ = [
     "__version__",
     "apply_depth_noise",
     "class_planes_to_pixels",
+    "fill_thin_depth_holes",
     "felzenszwalb_mesh",
     "felzenszwalb_voxels",
     "supervoxel_mesh",
@@ -245,6 +246,7 @@ def supervoxel_voxels(
     connectivity: int = 26,
 ) -> NDArray[np.uint32]: ...
 def class_planes_to_pixels(planes: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.uint8]]: ...
+def fill_thin_depth_holes(depth: NDArray[np.float32]) -> NDArray[np.float32]: ...
 def nearest_points(
     reference: NDArray[np.float32], queries: NDArray[np.float32], radius: float
 ) -> tuple[NDArray[np.int64], NDArray[np.float32]]: ...

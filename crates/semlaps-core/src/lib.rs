@@ -3,6 +3,7 @@
 //! Everything here is plain Rust with no Python in sight; `semlaps-py` wraps it.
 //! Modules follow the stages of the system:
 //! - [`camera`]: pinhole intrinsics and rigid camera poses, with validation;
+//! - [`depth`]: depth images as the segmentation network takes them;
 //! - [`synthetic`]: procedural indoor RGB-D scenes with exact ground truth;
 //! - [`map`]: the dense semantic voxel map (TSDF, label fusion, surface, meshes, persistence);
 //! - [`mesh`]: labelled triangle meshes;
@@ -11,6 +12,7 @@
 //! - [`threads`]: the thread pool the parallel stages run on.
 
 pub mod camera;
+pub mod depth;
 pub mod error;
 pub mod io;
 pub mod map;

@@ -95,14 +95,27 @@ fn nearest_points<'py>(
 fn class_planes_to_pixels<'py>(py: Python<'py>, planes: PyReadonlyArray3<'py, f32>) -> PyResult<PlanesToPixels<'py>> {
     let a = planes.as_array();
     let (c, h, w) = (a.shape()[0], a.shape()[1], a.shape()[2]);
-    let data: std::borrow::Cow<[f32]> = match a.as_slice() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(a.iter().copied().collect()),
-    };
+    let data = map::contiguous(&a);
     let (probs, labels) = run(py, || semlaps_core::map::class_planes_to_pixels(&data, c))?;
     let probs = Array3::from_shape_vec((h, w, c), probs).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     let labels = Array2::from_shape_vec((h, w), labels).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     Ok((probs.into_pyarray(py), labels.into_pyarray(py)))
+}
+
+/// A depth image (H, W) float32 metres as the segmentation network takes it: its
+/// one-pixel gaps (invalid pixels between two valid neighbours on opposite sides)
+/// filled with the neighbours' mean; wider holes stay 0.
+#[pyfunction]
+fn fill_thin_depth_holes<'py>(
+    py: Python<'py>,
+    depth: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let a = depth.as_array();
+    let (h, w) = (a.shape()[0], a.shape()[1]);
+    let data = map::contiguous(&a);
+    let filled = run(py, || semlaps_core::depth::fill_thin_holes(&data, w, h))?;
+    let filled = Array2::from_shape_vec((h, w), filled).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(filled.into_pyarray(py))
 }
 
 type PlanesToPixels<'py> = (Bound<'py, PyArray3<f32>>, Bound<'py, PyArray2<u8>>);
@@ -316,6 +329,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     m.add_function(wrap_pyfunction!(class_planes_to_pixels, m)?)?;
+    m.add_function(wrap_pyfunction!(fill_thin_depth_holes, m)?)?;
     m.add_class::<mcap::McapRgbd>()?;
     m.add_class::<sens::SensFile>()?;
     Ok(())

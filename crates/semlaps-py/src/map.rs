@@ -16,7 +16,9 @@ use semlaps_core::mesh::TriMesh;
 use crate::{matrix4, run, to_py_err};
 
 /// The array's data without a copy when it is C-contiguous.
-fn contiguous<'a, T: Clone, D: numpy::ndarray::Dimension>(a: &numpy::ndarray::ArrayView<'a, T, D>) -> Cow<'a, [T]> {
+pub(crate) fn contiguous<'a, T: Clone, D: numpy::ndarray::Dimension>(
+    a: &numpy::ndarray::ArrayView<'a, T, D>,
+) -> Cow<'a, [T]> {
     match a.to_slice() {
         Some(s) => Cow::Borrowed(s),
         None => Cow::Owned(a.iter().cloned().collect()),

@@ -155,7 +155,8 @@ class LPNRuntime:
             depth = np.asarray(Image.fromarray(depth.astype(np.float32)).resize((mw, mh), Image.NEAREST))
             k = scale_intrinsics(k, mw / w, mh / h)
         rgb = (np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32) / 255.0)[None]
-        d = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)[None, None]
+        # One-pixel gaps (a registration moiré on real sensors) filled as in training.
+        d = _core.fill_thin_depth_holes(np.ascontiguousarray(depth, dtype=np.float32))[None, None]
         return rgb, d, k.astype(np.float32)[None]
 
     def _jumped(self, index: int, pose: np.ndarray) -> bool:

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torchvision.transforms.v2 import functional as TF
 
+from .. import _core
 from ..datasets import Dataset, DatasetError
 from ..geometry import scale_intrinsics
 
@@ -102,7 +103,9 @@ class MultiViewSamples(torch.utils.data.Dataset):
             h, w = f.size
             ks.append(scale_intrinsics(f.intrinsics, self.size[1] / w, self.size[0] / h))
             rgb.append(_resize(torch.from_numpy(f.color).permute(2, 0, 1).float() / 255.0, self.size, "bilinear"))
-            depth.append(_resize(torch.from_numpy(f.depth)[None], self.size, "nearest"))
+            d = _resize(torch.from_numpy(f.depth)[None], self.size, "nearest")[0].numpy()
+            # The runtime's input conditioning (LPNRuntime): one-pixel depth gaps filled.
+            depth.append(torch.from_numpy(_core.fill_thin_depth_holes(np.ascontiguousarray(d, dtype=np.float32)))[None])
             labels.append(_resize(torch.from_numpy(f.labels.astype(np.int64))[None], self.size, "nearest"))
             poses.append(f.pose)
         rgb_t, depth_t, labels_t = torch.stack(rgb), torch.stack(depth), torch.stack(labels)[:, 0]
