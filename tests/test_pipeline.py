@@ -38,6 +38,7 @@ def test_run_with_oracle_labels_then_eval(tmp_path, gt_mesh):
         assert (run / name).is_file(), name
     summary = json.loads((run / "summary.json").read_text())
     assert summary["complete"] and summary["frames"] == 40 and summary["key_frames"] == 20
+    assert summary["up"] == "z"  # the synthetic rooms' vertical, found from the camera poses
     assert summary["segments"] > 10
     assert "integrate" in r.stdout and "Hz" in r.stdout
     assert "oracle_labels: true" in (run / "config.yaml").read_text()
@@ -111,22 +112,50 @@ def small_run(tmp_path_factory) -> Path:
     return out / "latest"
 
 
-def test_render_draws_the_floor_in_its_class_colour(small_run, tmp_path):
+def floor_share(run: Path, pic: Path) -> tuple[float, np.ndarray]:
+    """`semlaps render RUN` at 400 pixels wide: the share of the drawn pixels in the
+    floor's class colour as an upward surface is shaded, and the picture."""
     from PIL import Image
 
     from semlaps.classes import CLASS_NAMES, colorize
 
-    pic = tmp_path / "mesh.png"
-    r = semlaps("render", str(small_run), "--out", str(pic), "--width", "400")
+    r = semlaps("render", str(run), "--out", str(pic), "--width", "400")
     assert r.returncode == 0, r.stderr
     image = np.asarray(Image.open(pic).convert("RGB"))
-    assert image.shape[1] == 400 + 170  # the picture (margin included), the legend
     drawn = image[:, :400][(image[:, :400] != 255).any(axis=2)]
     # Seen from 55 degrees above, an upward normal is shaded by 0.35 + 0.65 sin 55.
     floor = colorize(np.array([CLASS_NAMES.index("floor")]))[0] * (0.35 + 0.65 * np.sin(np.radians(55)))
-    share = (np.abs(drawn.astype(float) - floor).max(axis=1) <= 6).mean()
-    assert share > 0.1, share
+    return float((np.abs(drawn.astype(float) - floor).max(axis=1) <= 6).mean()), image
+
+
+def test_render_draws_the_floor_in_its_class_colour(small_run, tmp_path):
+    pic = tmp_path / "mesh.png"
+    share, image = floor_share(small_run, pic)
+    assert share > 0.1
+    assert image.shape[1] == 400 + 170  # the picture (margin included), the legend
     assert semlaps("render", str(tmp_path / "none"), "--out", str(pic)).returncode == 1
+
+
+def test_render_looks_down_the_vertical_the_run_found(tmp_path):
+    """A world whose vertical is y (as the HoloLens poses have it): the run finds it from
+    the camera poses and the picture shows the floor from above (with z as the
+    vertical it is seen edge-on)."""
+    import dataclasses
+
+    from semlaps.pipeline import Mapper, MapperConfig, write_outputs
+
+    z_to_y = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
+    seq = SyntheticSequence(seed=5, frames=30, width=160, height=120, sensor="kinect")
+    mapper = Mapper(MapperConfig(oracle_labels=True, key_every=3))
+    for i in range(len(seq)):
+        f = seq[i]
+        mapper.step(dataclasses.replace(f, pose=z_to_y @ f.pose))
+    assert mapper.vertical_axis == "y"
+    write_outputs(mapper, tmp_path, complete=True)
+    assert floor_share(tmp_path, tmp_path / "mesh.png")[0] > 0.1
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    (tmp_path / "summary.json").write_text(json.dumps({**summary, "up": "z"}))
+    assert floor_share(tmp_path, tmp_path / "mesh.png")[0] < 0.02
 
 
 def test_view_logs_the_run_to_an_rrd_file(small_run, tmp_path):

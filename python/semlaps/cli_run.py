@@ -176,6 +176,15 @@ def cmd_eval_scannet(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_vertical_axis(run_dir: Path) -> str | None:
+    """The vertical a run found from its camera poses (summary.json's 'up'), if any."""
+    try:
+        up = json.loads((run_dir / "summary.json").read_text()).get("up")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return up if isinstance(up, str) else None
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from PIL import Image
 
@@ -185,6 +194,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     run_dir = Path(args.run)
     path = run_dir / ("mesh_rgb.ply" if args.rgb else "mesh.ply") if run_dir.is_dir() else run_dir
+    up = args.up or run_vertical_axis(run_dir if run_dir.is_dir() else run_dir.parent) or "z"
     try:
         mesh = read_mesh(path)
     except MeshError as e:
@@ -199,7 +209,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         colors = colorize(labels.astype(np.int64))
     try:
         clip = None if args.clip_height <= 0 else args.clip_height
-        image = render(mesh["vertices"], mesh["faces"], colors, args.width, args.azimuth, args.elevation, clip, args.up)
+        image = render(mesh["vertices"], mesh["faces"], colors, args.width, args.azimuth, args.elevation, clip, up)
     except ValueError as e:
         raise CliError(f"{path}: {e}") from e
     picture = legend(image, labels.astype(np.int64)) if labels is not None and not args.rgb else None
@@ -338,7 +348,12 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--width", type=int, default=1200, help="picture width in pixels (default 1200)")
     p.add_argument("--azimuth", type=float, default=-60.0, help="view direction about the vertical, degrees")
     p.add_argument("--elevation", type=float, default=55.0, help="view angle above the horizon, degrees")
-    p.add_argument("--up", default="z", help="the world's vertical axis: x, y, z, -x, -y or -z (default z)")
+    p.add_argument(
+        "--up",
+        default=None,
+        help="the world's vertical axis: x, y, z, -x, -y or -z (default: the run's, found from its camera "
+        "poses; z for a mesh without a run)",
+    )
     p.add_argument(
         "--clip-height", type=float, default=2.0, help="leave out what is higher above the floor, metres (0: keep all)"
     )

@@ -124,6 +124,7 @@ class Mapper:
         self._key_frames = 0
         self._qpos_revision = 0
         self._refined_revision = -1
+        self._camera_up = np.zeros(3)  # sum of the cameras' up directions (-y in OpenCV axes)
 
     def step(self, frame: Frame) -> FrameResult:
         cfg = self.config
@@ -132,6 +133,7 @@ class Mapper:
         ms = dict.fromkeys(STAGES, 0.0)
         t = start = time.perf_counter()
         integrated = self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
+        self._camera_up -= np.asarray(frame.pose, np.float64)[:3, 1]
         ms["integrate"] = _since(t)
         labels = None
         if key:
@@ -194,6 +196,16 @@ class Mapper:
                 mesh["vertices"], radius=1.5 * self.config.voxel_size, fallback=mesh["labels"]
             )
         return mesh
+
+    @property
+    def vertical_axis(self) -> str | None:
+        """The world axis nearest the cameras' mean up direction ('z', '-y', ...): the
+        vertical of a sequence whose poses come from a gravity-aware tracker, as a
+        hand-held or head-worn camera is held level on average. None before any frame."""
+        if not np.any(self._camera_up):
+            return None
+        axis = int(np.argmax(np.abs(self._camera_up)))
+        return ("" if self._camera_up[axis] > 0 else "-") + "xyz"[axis]
 
     def timing_summary(self) -> dict[str, dict[str, float]]:
         """Median and 90th percentile ms per stage, over all frames and over key-frames."""
@@ -298,6 +310,7 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
         "segments": mapper.segments.segment_count if mapper.segments is not None else None,
         "labeller": "oracle" if mapper.runtime is None else mapper.runtime.name,
         "refined": mapper.refined is not None,
+        "up": mapper.vertical_axis,
         "timing": mapper.timing_summary(),
     }
     (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
