@@ -163,5 +163,5 @@ def test_view_logs_the_run_to_an_rrd_file(small_run, tmp_path):
     rrd = tmp_path / "run.rrd"
     r = semlaps("view", str(small_run), "--data", SPEC.format(frames=30), "--every", "10", "--save", str(rrd))
     assert r.returncode == 0, r.stderr
-    assert "10 label images" in r.stdout and "3 frames" in r.stdout, r.stdout
+    assert "10 label images" in r.stdout and "3 frames" in r.stdout and "z up" in r.stdout, r.stdout
     assert rrd.stat().st_size > 100_000

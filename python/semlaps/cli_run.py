@@ -176,25 +176,17 @@ def cmd_eval_scannet(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_vertical_axis(run_dir: Path) -> str | None:
-    """The vertical a run found from its camera poses (summary.json's 'up'), if any."""
-    try:
-        up = json.loads((run_dir / "summary.json").read_text()).get("up")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return up if isinstance(up, str) else None
-
-
 def cmd_render(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from .classes import colorize
+    from .pipeline import read_vertical_axis
     from .render import legend, render
     from .segmentation import MeshError, read_mesh
 
     run_dir = Path(args.run)
     path = run_dir / ("mesh_rgb.ply" if args.rgb else "mesh.ply") if run_dir.is_dir() else run_dir
-    up = args.up or run_vertical_axis(run_dir if run_dir.is_dir() else run_dir.parent) or "z"
+    up = args.up or read_vertical_axis(run_dir if run_dir.is_dir() else run_dir.parent) or "z"
     try:
         mesh = read_mesh(path)
     except MeshError as e:

@@ -317,6 +317,15 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
     return summary
 
 
+def read_vertical_axis(run: Path) -> str | None:
+    """The vertical a run found from its camera poses (summary.json's 'up'), if it has one."""
+    try:
+        up = json.loads((run / "summary.json").read_text()).get("up")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return up if isinstance(up, str) else None
+
+
 @contextlib.contextmanager
 def _stop_on_interrupt() -> Iterator[threading.Event]:
     """While active, the first Ctrl-C only sets the event, so the loop can finish its

@@ -12,6 +12,7 @@ import yaml
 
 from .classes import CLASS_NAMES, colorize
 from .datasets.base import Dataset
+from .pipeline import read_vertical_axis
 from .segmentation import read_mesh
 
 
@@ -38,7 +39,9 @@ def log_run(run: Path, dataset: Dataset | None = None, every: int = 1, save: Pat
         rr.save(save)
     rr.log("/", rr.AnnotationContext([(c, n, tuple(int(x) for x in colorize(np.array([c]))[0]))
                                       for c, n in enumerate(CLASS_NAMES)]), static=True)  # fmt: skip
-    rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    up = read_vertical_axis(run) or "z"
+    view = f"RIGHT_HAND_{up[-1].upper()}_{'DOWN' if up.startswith('-') else 'UP'}"
+    rr.log("world", getattr(rr.ViewCoordinates, view), static=True)
     logged: dict[str, Any] = {}
     mesh = read_mesh(run / "mesh.ply")
     labels = mesh.get("labels", np.zeros(len(mesh["vertices"]), np.uint32)).astype(np.int64)
@@ -77,4 +80,5 @@ def log_run(run: Path, dataset: Dataset | None = None, every: int = 1, save: Pat
             rr.log("world/camera/image/depth", rr.DepthImage(f.depth, meter=1.0))
             frames += 1
     logged["frames"] = frames
+    logged["up"] = up
     return logged
