@@ -15,9 +15,10 @@ const OPPOSITE: [(isize, isize); 4] = [(1, 0), (0, 1), (1, 1), (1, -1)];
 /// `depth` (row-major, `width` x `height`, metres, invalid where not a positive finite
 /// number) with its one-pixel gaps filled: an invalid pixel whose two neighbours on
 /// opposite sides (left and right, above and below, or across a diagonal) are both
-/// valid takes the mean of all such pairs. Wider holes and the image border stay as
-/// they are (0 where invalid), so a hole's rim is never smeared inwards. Valid pixels
-/// are copied unchanged. One pass: a filled pixel does not fill its neighbours.
+/// valid takes the mean of all such pairs; neighbours outside the image count as
+/// invalid. Wider holes stay as they are (0), so a hole's rim is never smeared inwards.
+/// Valid pixels are copied unchanged. One pass: a filled pixel does not fill its
+/// neighbours.
 pub fn fill_thin_holes(depth: &[f32], width: usize, height: usize) -> Result<Vec<f32>> {
     if width.checked_mul(height) != Some(depth.len()) {
         return Err(Error::invalid(format!(
