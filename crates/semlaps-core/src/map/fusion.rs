@@ -5,8 +5,8 @@
 use rayon::prelude::*;
 
 use super::{
-    blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, MapConfig, VoxelMap, BLOCK_SIDE,
-    BLOCK_VOXELS,
+    argmax, blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, MapConfig, VoxelMap,
+    BLOCK_SIDE, BLOCK_VOXELS,
 };
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
@@ -91,12 +91,19 @@ const LANES: usize = 8;
 /// takes a copy compiled for its length: unrolled, without bounds checks or remainder
 /// loops, a fused voxel costs about 145 instructions instead of 220. Both sum in the
 /// same order, so they give the same bits.
+/// Returns the arg-max class of the result.
 #[inline]
-fn bayes_update(prior: &mut [f32], obs: &[f32]) {
+fn bayes_update(prior: &mut [f32], obs: &[f32]) -> u16 {
     const SCANNET_CLASSES: usize = 21;
     match (<&mut [f32; SCANNET_CLASSES]>::try_from(&mut *prior), obs.first_chunk::<SCANNET_CLASSES>()) {
-        (Ok(prior), Some(obs)) => bayes_update_fixed(prior, obs),
-        _ => bayes_update_any(prior, obs),
+        (Ok(prior), Some(obs)) => {
+            bayes_update_fixed(prior, obs);
+            argmax_fixed(prior)
+        }
+        _ => {
+            bayes_update_any(prior, obs);
+            argmax(prior)
+        }
     }
 }
 
@@ -123,6 +130,31 @@ fn bayes_update_fixed<const N: usize>(prior: &mut [f32; N], obs: &[f32; N]) {
     for p in prior.iter_mut() {
         *p = (*p * inv).max(STATE_FLOOR);
     }
+}
+
+/// `argmax` for a length known at compile time (up to 32): the maximum in lanes, then
+/// the first position holding it from a bit mask, without a branch per class (a
+/// mispredicted exit from the search took 30 ns per fused voxel).
+#[allow(clippy::needless_range_loop)]
+#[inline]
+fn argmax_fixed<const N: usize>(p: &[f32; N]) -> u16 {
+    const { assert!(N <= 32) };
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    for run in 0..N / LANES {
+        for j in 0..LANES {
+            let v = p[run * LANES + j];
+            lanes[j] = if v > lanes[j] { v } else { lanes[j] };
+        }
+    }
+    for i in N / LANES * LANES..N {
+        lanes[0] = if p[i] > lanes[0] { p[i] } else { lanes[0] };
+    }
+    let max = lanes.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+    let mut at = 0u32;
+    for i in 0..N {
+        at |= ((p[i] == max) as u32) << i;
+    }
+    at.trailing_zeros().min(N as u32 - 1) as u16
 }
 
 #[inline]
@@ -250,10 +282,13 @@ impl Frame<'_> {
             if store.slot[vi] == LabelStore::NONE {
                 store.slot[vi] = store.observations.len() as u16;
                 store.observations.push(0);
+                store.class.push(0);
                 store.probs.extend(std::iter::repeat_n(1.0 / c as f32, c));
             }
             let s = store.slot[vi] as usize;
-            bayes_update(&mut store.probs[s * c..(s + 1) * c], &self.probs[px * c..(px + 1) * c]);
+            // num_classes <= 256: a class fits a byte.
+            store.class[s] =
+                bayes_update(&mut store.probs[s * c..(s + 1) * c], &self.probs[px * c..(px + 1) * c]) as u8;
             store.observations[s] += 1;
             fused += 1;
         }
@@ -456,8 +491,15 @@ mod tests {
             let obs: Vec<f32> = (0..21).map(|_| rng.random_range(0.0f32..1.0).powi(4)).collect();
             let prior: Vec<f32> = (0..21).map(|_| rng.random_range(0.0f32..1.0).powi(8).max(STATE_FLOOR)).collect();
             let (mut fixed, mut any) = (prior.clone(), prior);
-            bayes_update(&mut fixed, &obs);
+            let class = bayes_update(&mut fixed, &obs);
             bayes_update_any(&mut any, &obs);
+            // The fixed-length arg-max is the general one, ties (to the first) included.
+            assert_eq!(class, argmax(&any));
+            let mut tied = any.clone();
+            tied[17] = tied[argmax(&any) as usize];
+            let first = (argmax(&any) as usize).min(17);
+            assert_eq!(argmax_fixed::<21>(tied.as_slice().try_into().unwrap()) as usize, first);
+            assert_eq!(argmax(&tied) as usize, first);
             assert_eq!(
                 fixed.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
                 any.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
@@ -621,5 +663,20 @@ mod tests {
             }
         }
         assert!(more * 100 < sa.voxels.len(), "{more} of {} surface voxels", sa.voxels.len());
+        // Each labelled voxel's class is the arg-max of its probabilities (mixed evidence:
+        // the class changes from frame to frame).
+        let mut labelled = 0;
+        for b in &hinted.blocks {
+            let Some(store) = &b.labels else { continue };
+            for i in 0..BLOCK_VOXELS {
+                if let Some((p, _)) = store.get(i, 21) {
+                    assert_eq!(store.class_of(i), Some(argmax(p) as u8));
+                    labelled += 1;
+                } else {
+                    assert_eq!(store.class_of(i), None);
+                }
+            }
+        }
+        assert!(labelled > 1000, "{labelled}");
     }
 }

@@ -90,7 +90,7 @@ impl VoxelMap {
         if b.weight[i] < min_weight {
             return None;
         }
-        let label = b.labels.as_ref().and_then(|l| l.get(i, self.config.num_classes)).map_or(0, |(p, _)| argmax(p));
+        let label = b.labels.as_ref().and_then(|l| l.class_of(i)).map_or(0, u16::from);
         Some(Corner { v, t: b.tsdf[i], pos: self.voxel_center(v), color: b.color[i], label })
     }
 
@@ -162,14 +162,25 @@ fn polygonise(part: &mut Part, local: &mut FxHashMap<EdgeKey, u32>, t: [&Corner;
     }
 }
 
-pub(super) fn argmax(p: &[f32]) -> u16 {
-    let mut best = 0;
-    for (i, &v) in p.iter().enumerate() {
-        if v > p[best] {
-            best = i;
+/// Running maxima in `argmax`: one is a chain of dependent compares, which doubled the
+/// time of fusion (which keeps every fused voxel's class).
+const MAX_LANES: usize = 8;
+
+/// The first class of highest probability: the maximum, in lanes, then where it first is.
+#[inline]
+pub(crate) fn argmax(p: &[f32]) -> u16 {
+    let mut lanes = [f32::NEG_INFINITY; MAX_LANES];
+    let mut runs = p.chunks_exact(MAX_LANES);
+    for run in &mut runs {
+        for (m, &v) in lanes.iter_mut().zip(run) {
+            *m = if v > *m { v } else { *m };
         }
     }
-    best as u16
+    for &v in runs.remainder() {
+        lanes[0] = if v > lanes[0] { v } else { lanes[0] };
+    }
+    let max = lanes.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+    p.iter().position(|&v| v == max).unwrap_or(0) as u16
 }
 
 #[cfg(test)]

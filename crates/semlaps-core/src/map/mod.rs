@@ -24,6 +24,7 @@ use rustc_hash::FxHashMap;
 
 pub use fusion::{class_planes_to_pixels, FuseUpdate, Fusion, ProbabilityImage};
 pub use integrate::Update;
+pub(crate) use mesh::argmax;
 pub use surface::{BlockSurface, Surface, SurfacePoint};
 pub use transfer::Transfer;
 
@@ -138,18 +139,34 @@ pub(crate) const MAX_SURFACE_TSDF: f32 = 0.5;
 
 /// Class probabilities of a block's labelled voxels: `slot[i]` indexes the `C`-long
 /// runs of `probs` and `observations` (u16::MAX: voxel i has none and keeps the prior).
+/// `class` (by slot too) holds the arg-max of each run of probabilities, kept with
+/// them: label look-ups (meshes, label images) then read one byte per voxel instead
+/// of C probabilities scattered over memory.
 #[derive(Clone)]
 pub struct LabelStore {
     pub slot: [u16; BLOCK_VOXELS],
     pub probs: Vec<f32>,
     pub observations: Vec<u32>,
+    pub class: Vec<u8>,
 }
 
 impl LabelStore {
     pub const NONE: u16 = u16::MAX;
 
     fn new() -> Box<LabelStore> {
-        Box::new(LabelStore { slot: [Self::NONE; BLOCK_VOXELS], probs: Vec::new(), observations: Vec::new() })
+        Box::new(LabelStore {
+            slot: [Self::NONE; BLOCK_VOXELS],
+            probs: Vec::new(),
+            observations: Vec::new(),
+            class: Vec::new(),
+        })
+    }
+
+    /// The fused class of voxel `i`, if it has been labelled.
+    #[inline]
+    pub fn class_of(&self, i: usize) -> Option<u8> {
+        let s = self.slot[i];
+        (s != Self::NONE).then(|| self.class[s as usize])
     }
 
     /// Probabilities and observation count of voxel `i`, if it has been labelled.

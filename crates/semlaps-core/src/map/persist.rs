@@ -11,7 +11,7 @@
 
 use std::path::Path;
 
-use super::{Block, BlockKey, LabelStore, MapConfig, VoxelMap, BLOCK_VOXELS};
+use super::{argmax, Block, BlockKey, LabelStore, MapConfig, VoxelMap, BLOCK_VOXELS};
 use crate::{Error, Result};
 
 const MAGIC: &[u8; 12] = b"SEMLAPS-MAP\0";
@@ -173,6 +173,7 @@ pub fn decode(data: &[u8]) -> Result<VoxelMap> {
             store.probs = vec![0.0; count * c];
             r.f32s(&mut store.probs)?;
             store.observations = (0..count).map(|_| r.u32()).collect::<Result<_>>()?;
+            store.class = store.probs.chunks_exact(c).map(|p| argmax(p) as u8).collect();
             b.labels = Some(store);
         }
         if map.index.contains_key(&key) {
@@ -231,6 +232,10 @@ mod tests {
         assert!(!map.changed_blocks(1).is_empty());
         assert_eq!(back.changed_blocks(1), map.changed_blocks(1));
         assert_eq!(back.changed_blocks(0), map.changed_blocks(0));
+        // The classes, which are not written, come back from the probabilities.
+        let (a, b) = (map.mesh(0.0), back.mesh(0.0));
+        assert!(a.labels.iter().any(|&l| l != 0));
+        assert_eq!(a.labels, b.labels);
     }
 
     #[test]
