@@ -9,7 +9,8 @@
 //! - [`mesh`]: labelled triangle meshes;
 //! - [`io`]: file formats (binary PLY meshes);
 //! - [`spatial`]: nearest-neighbour queries between point sets;
-//! - [`threads`]: the thread pool the parallel stages run on.
+//! - [`threads`]: the thread pool the parallel stages run on;
+//! - [`view_labels`]: the map's labels seen from a camera (a label image for any frame).
 
 pub mod camera;
 pub mod depth;
@@ -21,5 +22,6 @@ pub mod segment;
 pub mod spatial;
 pub mod synthetic;
 pub mod threads;
+pub mod view_labels;
 
 pub use error::{Error, Result};

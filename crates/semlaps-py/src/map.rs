@@ -12,6 +12,7 @@ use pyo3::types::PyDict;
 use semlaps_core::camera::pose_from_matrix;
 use semlaps_core::map::{persist, Fusion, MapConfig, ProbabilityImage, VoxelMap as CoreVoxelMap};
 use semlaps_core::mesh::TriMesh;
+use semlaps_core::view_labels::{labels_in_view, SegmentClasses};
 
 use crate::{matrix4, run, to_py_err};
 
@@ -308,6 +309,38 @@ impl VoxelMap {
         out.set_item("probs", Array2::from_shape_vec((n, c), t.probs).map_err(shape_err)?.into_pyarray(py))?;
         out.set_item("distance", Array1::from_vec(t.distance).into_pyarray(py))?;
         Ok(out)
+    }
+
+    /// The map's labels seen from a camera: (H, W) uint8 for `depth` (H, W) float32
+    /// metres seen with `intrinsics` from `pose` (camera-to-world), e.g. the label image
+    /// of a frame between key-frames. Each pixel takes the class of the segment of
+    /// `segments` (the IncrementalQpos following this map) at its depth point,
+    /// `segment_classes[id]` (uint8 by segment id; 0 or past the end: none); else the
+    /// fused class of the voxel there; else 0 (no label, or no valid depth).
+    #[pyo3(signature = (depth, intrinsics, pose, segments=None, segment_classes=None))]
+    fn labels_in_view<'py>(
+        &self,
+        py: Python<'py>,
+        depth: PyReadonlyArray2<'py, f32>,
+        intrinsics: PyReadonlyArray2<'py, f64>,
+        pose: PyReadonlyArray2<'py, f64>,
+        segments: Option<PyRef<'py, crate::segment::IncrementalQpos>>,
+        segment_classes: Option<PyReadonlyArray1<'py, u8>>,
+    ) -> PyResult<Bound<'py, PyArray2<u8>>> {
+        let d = depth.as_array();
+        let (h, w) = (d.shape()[0], d.shape()[1]);
+        let (depth, k) = (contiguous(&d), crate::intrinsics(&intrinsics, w, h)?);
+        let pose = pose_from_matrix(&matrix4(&pose, "pose")?).map_err(to_py_err)?;
+        let classes = segment_classes.as_ref().map(|c| c.as_array());
+        let classes = classes.as_ref().map(contiguous);
+        let segments = match (&segments, &classes) {
+            (Some(q), Some(c)) => Some(SegmentClasses { qpos: &q.inner, classes: c }),
+            (None, None) => None,
+            _ => return Err(PyValueError::new_err("segments and segment_classes go together: give both or neither")),
+        };
+        let map = &self.map;
+        let labels = run(py, || labels_in_view(map, segments, &depth, &k, &pose))?;
+        Ok(Array2::from_shape_vec((h, w), labels).map_err(shape_err)?.into_pyarray(py))
     }
 
     /// Saves the whole map to `path` (versioned binary with checksum; written atomically).

@@ -318,7 +318,7 @@ type Assignments<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray1<u32>>);
 /// `VoxelMap.surface(since=...)`). Segment ids are stable.
 #[pyclass(module = "semlaps._core")]
 pub struct IncrementalQpos {
-    inner: incremental::IncrementalQpos,
+    pub(crate) inner: incremental::IncrementalQpos,
     /// Rows of earlier tables, reused while their segments and map blocks are unchanged.
     table_cache: TableCache,
 }

@@ -483,6 +483,12 @@ impl IncrementalQpos {
         self.blocks[*b as usize].get(local).map(|e| e.segment)
     }
 
+    /// The segment of every voxel of map block `key` (`u32::MAX` where the voxel is not
+    /// an element), if the block holds elements: for lookups of many voxels per block.
+    pub fn block_segments(&self, key: &BlockKey) -> Option<&[u32; BLOCK_VOXELS]> {
+        self.block_index.get(key).map(|&b| &self.blocks[b as usize].segment)
+    }
+
     pub fn stats(&self, id: u32) -> Option<&SegmentStats> {
         self.segments.get(id as usize).map(|s| &s.stats).filter(|s| s.count > 0)
     }
