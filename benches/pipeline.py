@@ -1,7 +1,9 @@
 """Whole-pipeline speed: a synthetic sequence (Kinect noise) mapped with the shipped LPN,
 per-stage median ms on key-frames, the key-frame's time without the LPN (integration,
 fusion, QPOS and SegConvNet; fusion and QPOS run side by side) and with it, and the
-end-to-end frame rate, with the LPN on every frame and on every 10th.
+end-to-end frame rate, with the LPN on every frame and on every 10th. The frame's label
+image read from the map ("labels", on every frame) is timed on its own and left out of
+"no LPN"; the frame rate includes it.
 
     python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480] [--segconv A.onnx B.onnx]
     (after `maturin develop --release`)
@@ -48,7 +50,7 @@ def main() -> None:
             total = np.median([r["total"] for r in keys])
             # The key-frame's time without the LPN: fusion and QPOS overlap, so this is
             # less than the sum of the other stages.
-            native = np.median([r["total"] - r["lpn"] for r in keys])
+            native = np.median([r["total"] - r["lpn"] - r["labels"] for r in keys])
             cells = " ".join(f"{m:9.1f}" for m in medians)
             name = Path(model).name if model else "shipped"
             print(f"{size:8s} {key_every:9d} {cells} {native:9.1f} {total:9.1f} {fps:6.1f}  {name}")

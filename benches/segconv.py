@@ -58,7 +58,7 @@ def main() -> None:
     args = parser.parse_args()
     rt = SegConvRuntime(args.model, threads=args.threads)
     seq = SyntheticSequence(seed=7, frames=args.frames, width=320, height=240, sensor="kinect")
-    mapper = Mapper(MapperConfig(segconv=False, oracle_labels=True))
+    mapper = Mapper(MapperConfig(segconv=False, oracle_labels=True, frame_labels=False))
     for i in range(len(seq)):
         mapper.step(seq[i])
     seg = map_segments(mapper.map, mapper.segments, rt.k)

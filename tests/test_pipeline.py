@@ -128,6 +128,22 @@ def floor_share(run: Path, pic: Path) -> tuple[float, np.ndarray]:
     return float((np.abs(drawn.astype(float) - floor).max(axis=1) <= 6).mean()), image
 
 
+def test_run_saves_a_label_image_of_every_frame(small_run):
+    """Oracle labels on every 3rd frame: the frames between are labelled from the map,
+    and agree with their own truth."""
+    from PIL import Image
+
+    files = sorted((small_run / "labels").glob("*.png"))
+    assert [int(f.stem) for f in files] == list(range(30))
+    seq = SyntheticSequence(seed=5, frames=30, width=160, height=120, sensor="kinect")
+    for i in (13, 14, 28):
+        labels, f = np.asarray(Image.open(files[i])), seq[i]
+        assert labels.shape == f.depth.shape and labels.dtype == np.uint8
+        seen = (labels > 0) & (f.labels > 0)
+        assert seen.sum() > 0.8 * ((f.labels > 0) & (f.depth > 0)).sum()
+        assert (labels[seen] == f.labels[seen]).mean() > 0.9
+
+
 def test_render_draws_the_floor_in_its_class_colour(small_run, tmp_path):
     pic = tmp_path / "mesh.png"
     share, image = floor_share(small_run, pic)
@@ -163,5 +179,52 @@ def test_view_logs_the_run_to_an_rrd_file(small_run, tmp_path):
     rrd = tmp_path / "run.rrd"
     r = semlaps("view", str(small_run), "--data", SPEC.format(frames=30), "--every", "10", "--save", str(rrd))
     assert r.returncode == 0, r.stderr
-    assert "10 label images" in r.stdout and "3 frames" in r.stdout and "z up" in r.stdout, r.stdout
+    assert "30 label images" in r.stdout and "3 frames" in r.stdout and "z up" in r.stdout, r.stdout
     assert rrd.stat().st_size > 100_000
+
+
+def test_every_frame_gets_a_label_image_from_the_map_better_than_the_lpns():
+    """Held-out room, shipped models, key-frames every 10: the map's labels seen from
+    each frame (SegConvNet's where refined) beat the LPN's own labels on the key-frames,
+    and label the frames in between, which the LPN never sees."""
+    from semlaps.evaluation import confusion_matrix, scores
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=1000, frames=80, width=160, height=120, sensor="kinect")
+    mapper = Mapper(MapperConfig())
+    counts = {k: np.zeros((21, 21), np.int64) for k in ("lpn", "map@key", "map@other", "fused@other")}
+    labelled = []
+    for i in range(len(seq)):
+        f = seq[i]
+        r = mapper.step(f)
+        assert r.labels is not None and r.labels.shape == f.depth.shape and r.labels.dtype == np.uint8
+        assert (r.labels[f.depth <= 0] == 0).all()
+        assert (r.lpn_labels is not None) == r.key_frame and r.ms["labels"] > 0
+        if i < 20:
+            continue  # the map is young
+        truth = f.labels.astype(np.int64) * (f.depth > 0)
+        if r.key_frame:
+            counts["lpn"] += confusion_matrix(truth, r.lpn_labels)
+            counts["map@key"] += confusion_matrix(truth, r.labels)
+        else:
+            counts["map@other"] += confusion_matrix(truth, r.labels)
+            fused = mapper.map.labels_in_view(f.depth, f.intrinsics, f.pose)
+            counts["fused@other"] += confusion_matrix(truth, fused)
+            labelled.append(((r.labels > 0) & (truth > 0)).sum() / (truth > 0).sum())
+    miou = {k: scores(c).miou for k, c in counts.items()}
+    # Measured: LPN 0.468, the map at key-frames 0.812, between them 0.665 (fusion alone 0.396),
+    # labelled 0.88 of the pixels between key-frames (the rest not yet seen by a key-frame).
+    assert miou["map@key"] > miou["lpn"] + 0.15, miou
+    assert miou["map@other"] > 0.55 and miou["map@other"] > miou["fused@other"] + 0.1, miou
+    assert np.median(labelled) > 0.8, np.median(labelled)
+
+
+def test_frame_labels_can_be_turned_off():
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=5, frames=3, width=80, height=60)
+    mapper = Mapper(MapperConfig(frame_labels=False, oracle_labels=True, key_every=2))
+    results = [mapper.step(seq[i]) for i in range(3)]
+    assert [r.labels is None for r in results] == [False, True, False]
+    np.testing.assert_array_equal(results[0].labels, seq[0].labels)  # the oracle's own
+    assert all(r.ms["labels"] == 0 for r in results)

@@ -14,6 +14,7 @@ from .cli_common import CliError
 from .cli_lpn import add_parsers as add_lpn_parsers
 from .cli_run import add_parsers as add_run_parsers
 from .cli_segconv import add_parsers as add_segconv_parsers
+from .evaluation import FrameLabelScores
 from .mapping import evaluate_on_mesh
 from .synthetic import ROOM_KINDS, SENSORS, SyntheticSequence
 
@@ -126,8 +127,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except (ModelError, ValueError) as e:
         raise CliError(str(e)) from e
     source = "oracle labels" if mapper.runtime is None else f"{mapper.runtime.name}, {mapper.runtime.views} views"
+    frame_scores = FrameLabelScores()
     with tqdm(total=len(seq), desc=f"mapping ({source})", unit="frame") as bar:
-        folder, summary = run(seq, mapper, out / "runs", progress=bar.update)
+        folder, summary = run(seq, mapper, out / "runs", progress=bar.update, on_frame=frame_scores.add)
     gt = seq.scene.gt_mesh()
     seen = seq.visible_vertices(gt["vertices"], every=5)
     fused, coverage = evaluate_on_mesh(mapper.map, gt["vertices"], gt["labels"], mask=seen)
@@ -141,6 +143,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
             mapper.map, gt["vertices"], gt["labels"], mask=seen, refined=(r.centers, r.voxel_labels)
         )
         print(f"  + SegConvNet:       mIoU {100 * refined.miou:.1f}  mAcc {100 * refined.macc:.1f}")
+    if report := frame_scores.report(source):
+        print(report)
     from .classes import colorize
     from .render import legend, render
 

@@ -53,6 +53,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .runtime import ModelError
 
     cfg = config_from_args(args)
+    if not args.save_labels:
+        cfg = dataclasses.replace(cfg, frame_labels=False)  # no one would see them
     try:
         dataset = open_run_dataset(args)
         mapper = Mapper(cfg)
@@ -280,7 +282,12 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--dataloader", choices=[k for k in LAYOUTS], default=None, help="layout (default: detected)")
     p.add_argument("-n", "--frames", type=int, default=None, help="map only the first N frames")
     add_config_arguments(p)
-    p.add_argument("--save-labels", action="store_true", help="also write the 2D label image of each key-frame")
+    p.add_argument(
+        "--save-labels",
+        action="store_true",
+        help="also write every frame's 2D label image (labels/NNNNNN.png: the map's labels where the frame's depth "
+        "lands; with frame_labels: false in the config, the LPN's of each key-frame)",
+    )
     mcap = p.add_argument_group("MCAP logs (chosen automatically when unambiguous)")
     helps = {
         "color_topic": "the colour image topic",

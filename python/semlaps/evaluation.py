@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -58,3 +59,39 @@ def scores(confusion: np.ndarray) -> Scores:
         raise ValueError("the ground truth has no labelled element")
     miou, macc = float(np.nanmean(iou[present])), float(np.nanmean(acc[present]))
     return Scores(iou, acc, miou, macc, present, np.asarray(confusion, np.int64))
+
+
+class FrameLabelScores:
+    """2D scores of a run's label images against the frames' own labels, added frame by
+    frame (`add(frame, result)`, e.g. as `pipeline.run`'s `on_frame`): the map's labels
+    seen from every frame, and the labeller's own (the LPN's) on the key-frames. Pixels
+    without depth or without a true label are left out; frames without labels too."""
+
+    def __init__(self, num_classes: int = NUM_CLASSES):
+        self.map = np.zeros((num_classes, num_classes), np.int64)
+        self.labeller = np.zeros((num_classes, num_classes), np.int64)
+        self.num_classes = num_classes
+
+    def add(self, frame: Any, result: Any) -> None:
+        if frame.labels is None:
+            return
+        truth = np.where(frame.depth > 0, frame.labels, 0)
+        if result.labels is not None:
+            self.map += confusion_matrix(truth, result.labels, self.num_classes)
+        if result.lpn_labels is not None:
+            self.labeller += confusion_matrix(truth, result.lpn_labels, self.num_classes)
+
+    def report(self, labeller: str) -> str:
+        """Lines for a terminal; empty when nothing was scored."""
+        lines = []
+        if self.labeller.any():
+            s = scores(self.labeller)
+            lines.append(f"  {labeller}, key-frames: mIoU {100 * s.miou:.1f}  mAcc {100 * s.macc:.1f}")
+        if self.map.any():
+            s = scores(self.map)
+            unlabelled = self.map[:, 0].sum() / self.map.sum()
+            lines.append(
+                f"  the map seen from every frame: mIoU {100 * s.miou:.1f}  mAcc {100 * s.macc:.1f}"
+                f"  ({100 * unlabelled:.0f} % of the pixels not labelled yet)"
+            )
+        return "\n".join(["2D scores against the frames' labels:", *lines]) if lines else ""

@@ -5,7 +5,10 @@ Per frame the depth (+ colour) is integrated into the voxel map. On key-frames (
 `key_every` frames) the LPN labels the frame (sequentially, reusing its cached prior
 views), the probabilities are fused into the map, and QPOS follows the map's changed
 blocks incrementally, and SegConvNet refines the segments' labels, re-running only
-what the changed segments affect. Every stage is timed on every frame.
+what the changed segments affect. Every frame, key-frame or not, then gets a 2D label
+image read from the map where its depth lands (SegConvNet's labels where refined, else
+fusion's), so the frames between key-frames are labelled too, and consistently with
+the map. Every stage is timed on every frame.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from .mapping import oracle_labeller
 from .meshes import write_mesh
 from .segments import MapSegments, TooFewSegments, map_segments
 
-STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv")
+STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
 
 
 @dataclass
@@ -58,6 +61,7 @@ class MapperConfig:
     segconv_every: int = 1  # key-frames between refinements (the outputs are always refined)
     mesh_min_weight: float = 2.0
     fusion_tolerance: float = 0.05
+    frame_labels: bool = True  # every frame's label image from the map; off: key-frames', by the LPN
 
     @classmethod
     def load(cls, path: str | Path) -> MapperConfig:
@@ -82,9 +86,14 @@ class MapperConfig:
 
 @dataclass
 class FrameResult:
+    """labels: (H, W) uint8, the map's labels seen from this frame (`Mapper.labels_in_view`),
+    or with `frame_labels` off the LPN's on key-frames and None otherwise; lpn_labels:
+    on key-frames, the LPN's own (or the oracle's) labels."""
+
     index: int
     key_frame: bool
-    labels: np.ndarray | None  # (H, W) uint8 on key-frames
+    labels: np.ndarray | None
+    lpn_labels: np.ndarray | None = None
     ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -124,6 +133,7 @@ class Mapper:
         self._key_frames = 0
         self._qpos_revision = 0
         self._refined_revision = -1
+        self._segment_classes: np.ndarray | None = None  # uint8 by segment id: SegConvNet's classes
         self._camera_up = np.zeros(3)  # sum of the cameras' up directions (-y in OpenCV axes)
 
     def step(self, frame: Frame) -> FrameResult:
@@ -163,9 +173,29 @@ class Mapper:
                 ms["segconv"] = _since(t)
             self._key_frames += 1
         # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
+        lpn_labels = labels
+        if cfg.frame_labels:
+            t = time.perf_counter()
+            labels = self.labels_in_view(frame.depth, frame.intrinsics, frame.pose)
+            ms["labels"] = _since(t)
         ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
-        return FrameResult(frame.index, key, labels, ms)
+        return FrameResult(frame.index, key, labels, lpn_labels, ms)
+
+    def labels_in_view(self, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """The map's labels seen from a camera (any pose, e.g. a frame between key-frames):
+        (H, W) uint8 for depth (H, W) metres, the 3x3 intrinsics and the camera-to-world
+        pose. Each pixel takes the class the map holds where its depth lands: its
+        segment's SegConvNet class as of the last refinement, else the fused class of the
+        voxel there, else 0 (not yet labelled, or no valid depth)."""
+        args = (
+            np.ascontiguousarray(depth, np.float32),
+            np.asarray(intrinsics, np.float64),
+            np.asarray(pose, np.float64),
+        )
+        if self._segment_classes is None or self.segments is None:
+            return self.map.labels_in_view(*args)
+        return self.map.labels_in_view(*args, segments=self.segments, segment_classes=self._segment_classes)
 
     def refine(self) -> Refined | None:
         """SegConvNet's labels for the current segments (incrementally; nothing to do
@@ -182,6 +212,8 @@ class Mapper:
         probs = self.refiner.update(seg.ids, seg.inputs)
         labels = probs.argmax(axis=1).astype(np.uint8)
         self.refined = Refined(labels, seg)
+        self._segment_classes = np.zeros(int(seg.ids.max()) + 1, np.uint8)
+        self._segment_classes[seg.ids] = labels
         self._refined_revision = self.map.revision
         return self.refined
 
@@ -354,10 +386,11 @@ def run(
     frames: int | None = None,
     save_labels: bool = False,
     progress: Callable[[int], None] | None = None,
+    on_frame: Callable[[Frame, FrameResult], None] | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """Maps `dataset` (its first `frames` frames) into a new run folder under `out`.
-    On Ctrl-C the current frame is finished and the outputs so far are written before
-    KeyboardInterrupt is raised."""
+    """Maps `dataset` (its first `frames` frames) into a new run folder under `out`,
+    calling `on_frame(frame, result)` after each frame. On Ctrl-C the current frame is
+    finished and the outputs so far are written before KeyboardInterrupt is raised."""
     if isinstance(mapper, MapperConfig):
         mapper = Mapper(mapper)
     folder = new_run_dir(out)
@@ -367,7 +400,7 @@ def run(
     count = len(dataset) if frames is None else min(frames, len(dataset))
     with _stop_on_interrupt() as stop:
         try:
-            _map_frames(dataset, mapper, folder, count, save_labels, progress, stop)
+            _map_frames(dataset, mapper, folder, count, save_labels, progress, on_frame, stop)
         except Exception:
             # A bad frame midway (unreadable file, broken pose) keeps what was mapped.
             if mapper.timings:
@@ -386,6 +419,7 @@ def _map_frames(
     count: int,
     save_labels: bool,
     progress: Callable[[int], None] | None,
+    on_frame: Callable[[Frame, FrameResult], None] | None,
     stop: threading.Event,
 ) -> None:
     for i in range(count):
@@ -395,6 +429,8 @@ def _map_frames(
             from PIL import Image
 
             Image.fromarray(result.labels).save(folder / "labels" / f"{f.index:06d}.png")
+        if on_frame is not None:
+            on_frame(f, result)
         if progress is not None:
             progress(1)
         if stop.is_set():

@@ -71,13 +71,13 @@ def evaluate_scene(folder: Path, config: MapperConfig, label_map: Path | None = 
 
     dataset = open_scene(folder, label_map)
     mesh = read_mesh(gt_mesh_path(folder))
-    mapper = Mapper(config)
+    mapper = Mapper(config.updated({"frame_labels": False}))  # the 2D scores are the LPN's own
     cm2d = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for i in range(len(dataset)):
         frame = dataset[i]
         result = mapper.step(frame)
-        if result.labels is not None and frame.labels is not None:
-            cm2d += confusion_matrix(frame.labels, result.labels)
+        if result.lpn_labels is not None and frame.labels is not None:
+            cm2d += confusion_matrix(frame.labels, result.lpn_labels)
     refined = mapper.refine()
     out = {"2d": cm2d}
     fused, _ = evaluate_on_mesh(mapper.map, mesh["vertices"], mesh["labels"])

@@ -1,5 +1,5 @@
 """`semlaps view`: a run logged to rerun (the optional `viz` extra): the labelled and
-the colour map meshes, the segments, the key-frames' 2D labels, and, when the run's
+the colour map meshes, the segments, the frames' 2D labels, and, when the run's
 sequence is given, the camera path with its colour and depth frames."""
 
 from __future__ import annotations

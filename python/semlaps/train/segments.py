@@ -76,7 +76,7 @@ def scene_segments(
     scores). Snapshots with fewer than `k` segments are left out."""
     vertices, nyu40 = ground_truth(dataset)
     truth_classes = nyu40_to_scannet20(nyu40)
-    mapper = Mapper(config.updated({"segconv": False}))  # SegConvNet's inputs are fusion's labels
+    mapper = Mapper(config.updated({"segconv": False, "frame_labels": False}))  # its inputs are fusion's labels
     if mapper.segments is None:
         raise ValueError("make-segments needs QPOS (qpos: true)")
     at = {round(len(dataset) * (i + 1) / snapshots) for i in range(snapshots)}
@@ -107,7 +107,7 @@ def mesh_recipe_segments(dataset: Dataset, config: MapperConfig, k: int, radius:
     taking the fused probabilities of the mapped scene (nearest voxel within `radius`).
     The per-element arrays (`voxel_*`) then hold the mesh vertices."""
     mesh = ground_truth_mesh(dataset)
-    mapper = Mapper(config.updated({"segconv": False, "qpos": False}))
+    mapper = Mapper(config.updated({"segconv": False, "qpos": False, "frame_labels": False}))
     for i in range(len(dataset)):
         mapper.step(dataset[i])
     vertices = np.ascontiguousarray(mesh["vertices"], np.float32)
