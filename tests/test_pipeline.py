@@ -198,7 +198,7 @@ def test_every_frame_gets_a_label_image_from_the_map_better_than_the_lpns():
         f = seq[i]
         r = mapper.step(f)
         assert r.labels is not None and r.labels.shape == f.depth.shape and r.labels.dtype == np.uint8
-        assert (r.labels[f.depth <= 0] == 0).all()
+        assert (r.labels[_core.fill_thin_depth_holes(f.depth) <= 0] == 0).all()  # no depth, no label
         assert (r.lpn_labels is not None) == r.key_frame and r.ms["labels"] > 0
         if i < 20:
             continue  # the map is young
@@ -217,6 +217,30 @@ def test_every_frame_gets_a_label_image_from_the_map_better_than_the_lpns():
     assert miou["map@key"] > miou["lpn"] + 0.15, miou
     assert miou["map@other"] > 0.55 and miou["map@other"] > miou["fused@other"] + 0.1, miou
     assert np.median(labelled) > 0.8, np.median(labelled)
+
+
+def test_one_pixel_depth_gaps_get_labels_too():
+    """A moiré of one-pixel lines without depth (as the HoloLens has) is filled before the
+    map is read, so the label image has no such lines."""
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=5, frames=5, width=80, height=60)
+    mapper = Mapper(MapperConfig(oracle_labels=True, key_every=2))
+    for i in range(4):
+        mapper.step(seq[i])
+    f = seq[4]
+    holed = f.depth.copy()
+    holed[::5] = 0.0
+    holed[:, ::7] = 0.0
+    full = mapper.labels_in_view(f.depth, f.intrinsics, f.pose)
+    lines = mapper.labels_in_view(holed, f.intrinsics, f.pose)
+    raw = mapper.map.labels_in_view(holed, f.intrinsics, f.pose)
+    gaps = (holed == 0) & (f.depth > 0)
+    gaps[0], gaps[-1], gaps[:, 0], gaps[:, -1] = False, False, False, False  # the border stays a gap
+    assert (raw[gaps] == 0).all() and gaps.sum() > 1000
+    # Measured: 0.88 of the gap pixels as without the gaps, 0.89 labelled (0.997 without them):
+    # depth filled across an edge can land between two surfaces.
+    assert (lines[gaps] == full[gaps]).mean() > 0.8 and (lines[gaps] > 0).mean() > 0.8
 
 
 def test_frame_labels_can_be_turned_off():

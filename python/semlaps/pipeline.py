@@ -187,9 +187,10 @@ class Mapper:
         (H, W) uint8 for depth (H, W) metres, the 3x3 intrinsics and the camera-to-world
         pose. Each pixel takes the class the map holds where its depth lands: its
         segment's SegConvNet class as of the last refinement, else the fused class of the
-        voxel there, else 0 (not yet labelled, or no valid depth)."""
+        voxel there, else 0 (not yet labelled, or no valid depth). One-pixel gaps in the
+        depth (a registration moiré on real sensors) are filled first, as for the LPN."""
         args = (
-            np.ascontiguousarray(depth, np.float32),
+            _core.fill_thin_depth_holes(np.ascontiguousarray(depth, np.float32)),
             np.asarray(intrinsics, np.float64),
             np.asarray(pose, np.float64),
         )
