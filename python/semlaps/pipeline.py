@@ -172,12 +172,12 @@ class Mapper:
                 self.refine()
                 ms["segconv"] = _since(t)
             self._key_frames += 1
-        # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
         lpn_labels = labels
         if cfg.frame_labels:
             t = time.perf_counter()
             labels = self.labels_in_view(frame.depth, frame.intrinsics, frame.pose)
             ms["labels"] = _since(t)
+        # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
         ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
         return FrameResult(frame.index, key, labels, lpn_labels, ms)

@@ -115,6 +115,8 @@ impl<T: Copy> RecentBlocks<T> {
 /// The six face neighbours of a voxel, as offsets.
 const FACES: [[i64; 3]; 6] = [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]];
 
+/// `x.floor() as i64` without the libm call that `f64::floor` compiles to on the
+/// baseline x86-64 target (no SSE4.1 rounding instruction), once per pixel.
 #[inline]
 fn floor(x: f64) -> i64 {
     let i = x as i64;
