@@ -252,3 +252,22 @@ def test_frame_labels_can_be_turned_off():
     assert [r.labels is None for r in results] == [False, True, False]
     np.testing.assert_array_equal(results[0].labels, seq[0].labels)  # the oracle's own
     assert all(r.ms["labels"] == 0 for r in results)
+
+
+def test_label_images_refuse_bad_input_with_a_clear_message():
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=5, frames=2, width=80, height=60)
+    mapper = Mapper(MapperConfig(oracle_labels=True))
+    mapper.step(seq[0])
+    f = seq[1]
+    with pytest.raises(ValueError, match="give both or neither"):
+        mapper.map.labels_in_view(f.depth, f.intrinsics, f.pose, segments=mapper.segments)
+    with pytest.raises(ValueError, match=r"shape \(4, 4\)"):
+        mapper.labels_in_view(f.depth, f.intrinsics, np.eye(3))
+    with pytest.raises(ValueError, match="non-finite"):
+        mapper.labels_in_view(f.depth, f.intrinsics, np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="fx, fy > 0"):
+        mapper.labels_in_view(f.depth, np.diag([0.0, 1.0, 1.0]), f.pose)
+    # Nothing changed: the same image as before the bad calls.
+    np.testing.assert_array_equal(mapper.labels_in_view(f.depth, f.intrinsics, f.pose), mapper.step(f).labels)
