@@ -78,6 +78,8 @@ def test_run_bad_inputs_give_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
     cases.append((("run", SPEC.format(frames=2), "--oracle-labels", "--out", str(blocker / "o")), "not writable"))
+    bad_turn = ("run", SPEC.format(frames=2), "--set", "key_turn_deg=-5", "--out", str(tmp_path / "o"))
+    cases.append((bad_turn, "key_turn_deg must be a number of at least 0 (0: never), got -5"))
     for args, message in cases:
         r = semlaps(*args)
         assert r.returncode == 1, (args, r.stderr)
@@ -217,6 +219,49 @@ def test_every_frame_gets_a_label_image_from_the_map_better_than_the_lpns():
     assert miou["map@key"] > miou["lpn"] + 0.15, miou
     assert miou["map@other"] > 0.55 and miou["map@other"] > miou["fused@other"] + 0.1, miou
     assert np.median(labelled) > 0.8, np.median(labelled)
+
+
+def test_a_fast_camera_gets_key_frames_where_it_moved_or_turned_enough():
+    """A walk seen at 5 frames per second (about 0.09 m and 5 degrees per frame): besides
+    every key_every-th frame, a key-frame comes as soon as the camera has moved key_move_m
+    or turned key_turn_deg since the last one, so the label images between key-frames
+    keep up with what the camera sees."""
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=5, frames=40, width=80, height=60, fps=5.0)
+
+    def moved_turned(a, b):
+        cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2
+        return np.linalg.norm(b[:3, 3] - a[:3, 3]), np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+    # The rule, frame by frame, from the poses alone.
+    expected, last = [], None
+    for i, pose in enumerate(seq.poses):
+        key = last is None or i - last[0] >= 10
+        if not key:
+            moved, turned = moved_turned(last[1], pose)
+            key = moved >= 0.3 or turned >= 20.0
+        expected.append(key)
+        last = (i, pose) if key else last
+
+    def mapped(**settings):
+        mapper = Mapper(MapperConfig(oracle_labels=True, **settings))
+        flags, labelled = [], []
+        for i in range(len(seq)):
+            f = seq[i]
+            r = mapper.step(f)
+            flags.append(r.key_frame)
+            seen = (f.labels > 0) & (f.depth > 0)
+            if not r.key_frame:
+                labelled.append(((r.labels > 0) & seen).sum() / seen.sum())
+        return flags, np.mean(labelled)
+
+    flags, labelled = mapped()
+    assert flags == expected and sum(flags) > 8, "".join("K" if k else "." for k in flags)
+    still, labelled_still = mapped(key_move_m=0, key_turn_deg=0)
+    assert still == [i % 10 == 0 for i in range(len(seq))]
+    # Measured: 11 key-frames label 0.86 of the pixels between them; 4 (every 10th) label 0.67.
+    assert labelled > labelled_still + 0.1, (labelled, labelled_still)
 
 
 def test_one_pixel_depth_gaps_get_labels_too():

@@ -41,9 +41,11 @@ def test_eval_scannet_scores_a_split_and_resumes(tmp_path):
     assert abs(scores(files[0]["fusion"] + files[1]["fusion"]).miou - report["fusion"]["miou"]) < 1e-12
     # 2D is scored on the labelled key-frames only: the .sens scene has no labels.
     assert files[1]["2d"].sum() == 0 and files[0]["2d"].sum() > 0
-    # A scene's score is what semlaps run + semlaps eval give for it.
+    # A scene's score is what semlaps run + semlaps eval give for it, with key-frames at the
+    # same fixed spacing (eval-scannet adds none on fast motion).
     runs = tmp_path / "runs"
-    assert _cli("run", str(scans / "scene0000_00"), "--key-every", "5", "--out", str(runs)).returncode == 0
+    fixed = ["--key-every", "5", "--set", "key_move_m=0", "--set", "key_turn_deg=0"]
+    assert _cli("run", str(scans / "scene0000_00"), *fixed, "--out", str(runs)).returncode == 0
     gt = next((scans / "scene0000_00").glob("*_vh_clean_2.labels.ply"))
     single = json.loads(_cli("eval", str(runs / "latest"), str(gt), "--fused", "--json").stdout)
     assert abs(single["miou"] - scores(files[0]["fusion"]).miou) < 1e-9

@@ -16,10 +16,11 @@ from .datasets import LAYOUTS, DatasetError, open_dataset
 from .pipeline import STAGES, MapperConfig
 
 
-def config_from_args(args: argparse.Namespace) -> MapperConfig:
-    """The MapperConfig from --config, --set and the shortcut options."""
+def config_from_args(args: argparse.Namespace, base: MapperConfig | None = None) -> MapperConfig:
+    """The MapperConfig from `base` (default: the defaults), then --config, --set and the
+    shortcut options."""
     try:
-        cfg = MapperConfig()
+        cfg = base or MapperConfig()
         if args.config:
             config = getattr(args, "loaded_config", None) or recipes.load(args.config, args.command, True)
             cfg = cfg.updated(config.mapper, config.source)
@@ -157,7 +158,8 @@ def cmd_eval_scannet(args: argparse.Namespace) -> int:
 
     if args.key_every is None:
         args.key_every = 20  # the paper's key-frame spacing
-    cfg = config_from_args(args)
+    # ... and no key-frames in between, whatever the camera does (unless asked for).
+    cfg = config_from_args(args, MapperConfig(key_move_m=0.0, key_turn_deg=0.0))
     try:
         names = read_split(args.split)
         if args.limit:
@@ -263,7 +265,13 @@ def add_config_arguments(p: argparse.ArgumentParser, key_every: int = 10) -> Non
         help="YAML file of pipeline settings, or a recipe: a packaged name (scannet: the paper's settings) or file",
     )
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=f"override a setting ({fields})")
-    p.add_argument("--key-every", type=int, default=None, help=f"frames between key-frames (default {key_every})")
+    p.add_argument(
+        "--key-every",
+        type=int,
+        default=None,
+        help=f"most frames between key-frames (default {key_every}); sooner where the camera moved or turned "
+        "enough (settings key_move_m, key_turn_deg; 0: never)",
+    )
     p.add_argument("--model", default=None, help="LPN ONNX file (default: the shipped demo model)")
     p.add_argument("--oracle-labels", action="store_true", help="fuse the dataset's own labels instead of the LPN")
 

@@ -1,4 +1,5 @@
-"""Checks for camera intrinsics and poses shared by the readers and the pipeline."""
+"""Checks for camera intrinsics and poses, and camera motion, shared by the readers, the
+runtime and the pipeline."""
 
 from __future__ import annotations
 
@@ -64,3 +65,11 @@ def quaternion_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarr
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def camera_motion(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """How far a camera moved (metres) and turned (degrees) from pose `a` to pose `b`
+    (4x4 camera-to-world)."""
+    moved = float(np.linalg.norm(b[:3, 3] - a[:3, 3]))
+    r = a[:3, :3].T @ b[:3, :3]
+    return moved, float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))

@@ -2,7 +2,8 @@
 whole sequence with its outputs on disk.
 
 Per frame the depth (+ colour) is integrated into the voxel map. On key-frames (every
-`key_every` frames) the LPN labels the frame (sequentially, reusing its cached prior
+`key_every` frames, and sooner where the camera moved `key_move_m` or turned
+`key_turn_deg` since the last one) the LPN labels the frame (sequentially, reusing its cached prior
 views), the probabilities are fused into the map, and QPOS follows the map's changed
 blocks incrementally, and SegConvNet refines the segments' labels, re-running only
 what the changed segments affect. Every frame, key-frame or not, then gets a 2D label
@@ -32,6 +33,7 @@ import yaml
 
 from . import _core
 from .datasets.base import Dataset, Frame
+from .geometry import camera_motion
 from .mapping import oracle_labeller
 from .meshes import write_mesh
 from .segments import MapSegments, TooFewSegments, map_segments
@@ -47,7 +49,9 @@ class MapperConfig:
     truncation_voxels: float = 4.0
     min_depth: float = 0.1
     max_depth: float = 8.0
-    key_every: int = 10  # frames between key-frames (LPN + fusion + QPOS)
+    key_every: int = 10  # frames between key-frames (LPN + fusion + QPOS), at most
+    key_move_m: float = 0.3  # a key-frame sooner once the camera moved this far since the last (0: never)
+    key_turn_deg: float = 20.0  # ... or turned this much (0: never)
     lpn_model: str | None = None  # default: the shipped demo model
     lpn_views: int = 3
     lpn_key_every: int = 20  # frames between the LPN's cached prior views
@@ -104,6 +108,10 @@ class Mapper:
         self.config = cfg = config or MapperConfig()
         if cfg.key_every < 1:
             raise ValueError(f"key_every must be at least 1, got {cfg.key_every}")
+        for name in ("key_move_m", "key_turn_deg"):
+            value = getattr(cfg, name)
+            if not (isinstance(value, int | float) and np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number of at least 0 (0: never), got {value!r}")
         self.map = _core.VoxelMap(
             voxel_size=cfg.voxel_size,
             truncation_voxels=cfg.truncation_voxels,
@@ -131,6 +139,7 @@ class Mapper:
         self.timings: list[dict[str, float]] = []
         self._frames = 0
         self._key_frames = 0
+        self._last_key: tuple[int, np.ndarray] | None = None  # the last key-frame: its place in the sequence, its pose
         self._qpos_revision = 0
         self._refined_revision = -1
         self._segment_classes: np.ndarray | None = None  # uint8 by segment id: SegConvNet's classes
@@ -138,13 +147,16 @@ class Mapper:
 
     def step(self, frame: Frame) -> FrameResult:
         cfg = self.config
-        key = self._frames % cfg.key_every == 0
-        self._frames += 1
         ms = dict.fromkeys(STAGES, 0.0)
         t = start = time.perf_counter()
         integrated = self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
-        self._camera_up -= np.asarray(frame.pose, np.float64)[:3, 1]
+        pose = np.asarray(frame.pose, np.float64)  # a valid pose: integrate checked it
+        self._camera_up -= pose[:3, 1]
         ms["integrate"] = _since(t)
+        key = self._is_key_frame(pose)
+        if key:
+            self._last_key = (self._frames, pose)
+        self._frames += 1
         labels = None
         if key:
             t = time.perf_counter()
@@ -181,6 +193,19 @@ class Mapper:
         ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
         return FrameResult(frame.index, key, labels, lpn_labels, ms)
+
+    def _is_key_frame(self, pose: np.ndarray) -> bool:
+        """The first frame, `key_every` frames after the last key-frame, or sooner where the
+        camera moved or turned enough since it: a fast camera leaves no stretch of the map
+        unlabelled for long, and the LPN keeps its prior views (it drops them after jumps)."""
+        cfg = self.config
+        if self._last_key is None:
+            return True
+        frames, last = self._last_key
+        if self._frames - frames >= cfg.key_every:
+            return True
+        moved, turned = camera_motion(last, pose)
+        return (cfg.key_move_m > 0 and moved >= cfg.key_move_m) or (cfg.key_turn_deg > 0 and turned >= cfg.key_turn_deg)
 
     def labels_in_view(self, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """The map's labels seen from a camera (any pose, e.g. a frame between key-frames):

@@ -21,6 +21,8 @@ commands:
     snapshots: 1
     mapper:
       key_every: 20
+      key_move_m: 0.0       # no extra key-frames on fast motion: the paper's fixed spacing
+      key_turn_deg: 0.0
       segment_size: 60.0
       segconv: false        # the training data is the input of SegConvNet, not its output
 
@@ -33,4 +35,6 @@ commands:
   eval-scannet:
     mapper:
       key_every: 20         # key-frames every 20 frames, as in the paper's evaluation
+      key_move_m: 0.0       # and no others
+      key_turn_deg: 0.0
       segment_size: 60.0

@@ -24,7 +24,7 @@ from PIL import Image
 
 from .. import _core
 from ..datasets.base import Frame
-from ..geometry import check_intrinsics, check_pose, scale_intrinsics
+from ..geometry import camera_motion, check_intrinsics, check_pose, scale_intrinsics
 
 ONNX_FORMAT = "semlaps-lpn-onnx"
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "lpn-small-rgbd-240x320.onnx"
@@ -52,11 +52,6 @@ class _KeyFrame:
     depth: np.ndarray  # (1, H, W) at model resolution
     pose: np.ndarray  # (4, 4) float32
     cache: list[np.ndarray]  # one (C, h, w) map per cached level
-
-
-def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
-    r = a[:3, :3].T @ b[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def available_providers(device: str = "cpu") -> list[str]:
@@ -165,8 +160,8 @@ class LPNRuntime:
         last_index, last_pose = self._last
         if index - last_index > self.max_gap or index < last_index:
             return True
-        moved = float(np.linalg.norm(pose[:3, 3] - last_pose[:3, 3]))
-        return moved > self.max_jump_m or _rotation_deg(last_pose, pose) > self.max_jump_deg
+        moved, turned = camera_motion(last_pose, pose)
+        return moved > self.max_jump_m or turned > self.max_jump_deg
 
     def _feed(self, rgb, depth, k, pose) -> dict[str, np.ndarray]:
         mh, mw = self.size
