@@ -264,6 +264,33 @@ def test_a_fast_camera_gets_key_frames_where_it_moved_or_turned_enough():
     assert labelled > labelled_still + 0.1, (labelled, labelled_still)
 
 
+def test_key_frames_keep_up_with_the_fast_hololens_walk(hololens):
+    """Real data: the HoloLens walk moves about 0.7 m and turns about 36 degrees per 10
+    frames. With the motion triggers the LPN keeps its prior views (it drops them after
+    jumps of 0.5 m or 30 degrees) and far more of each frame's depth gets a label."""
+    from semlaps.datasets import open_dataset
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    ds = open_dataset(hololens)
+
+    def mapped(**settings):
+        mapper = Mapper(MapperConfig(segconv=False, **settings))
+        keys, labelled = 0, []
+        for i in range(len(ds)):
+            f = ds[i]
+            r = mapper.step(f)
+            keys += r.key_frame
+            labelled.append((r.labels[f.depth > 0] > 0).mean())
+        return keys, mapper.runtime.resets, np.mean(labelled)
+
+    # Measured: 39 key-frames, 1 reset, 0.89 labelled; every 10th frame: 15, 13, 0.75.
+    keys, resets, labelled = mapped()
+    keys_still, resets_still, labelled_still = mapped(key_move_m=0, key_turn_deg=0)
+    assert (keys_still, resets_still) == (15, 13)
+    assert keys > 30 and resets <= 2
+    assert labelled > labelled_still + 0.08, (labelled, labelled_still)
+
+
 def test_one_pixel_depth_gaps_get_labels_too():
     """A moiré of one-pixel lines without depth (as the HoloLens has) is filled before the
     map is read, so the label image has no such lines."""
