@@ -177,7 +177,8 @@ def test_onnx_matches_torch(trained, tmp_path, warp):
         pred = rt(f)
         names = input_names(model)
         with torch.no_grad():
-            expected = step(*(torch.from_numpy(feed[n]) for n in names))[0][0].permute(1, 2, 0).numpy()
+            logits = step(*(torch.from_numpy(feed[n]) for n in names))[0]
+            expected = torch.softmax(logits, 1)[0].permute(1, 2, 0).numpy()
         assert np.abs(pred.probs - expected).max() < 1e-4
         assert pred.views == 1 + min(i, 2)
         np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-5)
@@ -200,6 +201,37 @@ def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
         assert used == [min(i + 1, views) for i in range(4)]
     with pytest.raises(ValueError, match="1 to 3 views"):
         LPNRuntime(path, views=4)
+
+
+def test_exports_with_probabilities_still_run_and_give_the_same_labels(trained, tmp_path):
+    """Exports end in the logits, whose softmax the runtime takes natively; an export from
+    before that (a Softmax node last, no `scores` in the metadata) gives the same."""
+    import json
+
+    import onnx
+
+    path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
+    proto = onnx.load(str(path))
+    assert proto.graph.output[0].name == "logits"
+    softmax = onnx.helper.make_node("Softmax", ["logits"], ["probs"], axis=1)
+    proto.graph.node.append(softmax)
+    proto.graph.output[0].name = "probs"
+    entry = next(p for p in proto.metadata_props if p.key == "semlaps")
+    meta = json.loads(entry.value)
+    assert meta.pop("scores") == "logits"
+    entry.value = json.dumps(meta)
+    old = tmp_path / "old.onnx"
+    onnx.save(proto, str(old))
+    new_rt, old_rt = LPNRuntime(path, key_every=1), LPNRuntime(old, key_every=1)
+    assert new_rt.logits and not old_rt.logits
+    for f in _frames(3):
+        a, b = new_rt(f), old_rt(f)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert np.abs(a.probs - b.probs).max() < 1e-5
+    entry.value = json.dumps({**meta, "scores": "votes"})
+    onnx.save(proto, str(old))
+    with pytest.raises(ModelError, match="unknown class scores 'votes'"):
+        LPNRuntime(old)
 
 
 def test_runtime_resets_when_the_pose_jumps(trained, tmp_path):

@@ -89,14 +89,22 @@ fn nearest_points<'py>(
 }
 
 /// A segmentation net's class scores (C, H, W) float32 as fusion takes them: (H, W, C)
-/// float32, and the most likely class of each pixel (H, W) uint8 (the first of equal
+/// float32 probabilities (with `softmax`, the scores are logits and these their softmax
+/// per pixel), and the most likely class of each pixel (H, W) uint8 (the first of equal
 /// scores), in one native pass.
 #[pyfunction]
-fn class_planes_to_pixels<'py>(py: Python<'py>, planes: PyReadonlyArray3<'py, f32>) -> PyResult<PlanesToPixels<'py>> {
+#[pyo3(signature = (planes, softmax = false))]
+fn class_planes_to_pixels<'py>(
+    py: Python<'py>,
+    planes: PyReadonlyArray3<'py, f32>,
+    softmax: bool,
+) -> PyResult<PlanesToPixels<'py>> {
+    use semlaps_core::map::Scores;
     let a = planes.as_array();
     let (c, h, w) = (a.shape()[0], a.shape()[1], a.shape()[2]);
     let data = map::contiguous(&a);
-    let (probs, labels) = run(py, || semlaps_core::map::class_planes_to_pixels(&data, c))?;
+    let scores = if softmax { Scores::Logits } else { Scores::Probabilities };
+    let (probs, labels) = run(py, || semlaps_core::map::class_planes_to_pixels(&data, c, scores))?;
     let probs = Array3::from_shape_vec((h, w, c), probs).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     let labels = Array2::from_shape_vec((h, w), labels).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     Ok((probs.into_pyarray(py), labels.into_pyarray(py)))

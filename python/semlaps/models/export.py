@@ -5,8 +5,10 @@ re-projection of the cached prior views, the fusion and the decoder. The slot ax
 the prior inputs is dynamic, so the runtime passes only the views it uses (the cost
 grows with them); `prior_valid` marks filled slots, so an empty slot (all the runtime
 passes for a first frame) works too. `slots` M is the most the runtime keeps. It returns the
-class probabilities and the current frame's cache entry (its latent priors, or its
-stride-4 logits for late fusion), which the runtime keeps for later frames.
+class logits at the input size (the runtime takes their softmax natively: onnxruntime's
+Softmax over the class axis was most of the graph's time) and the current frame's cache
+entry (its latent priors, or its stride-4 logits for late fusion), which the runtime
+keeps for later frames.
 
 The file's metadata (key `semlaps`) holds what the runtime needs: the config, the
 input size, the slot count and the shapes of the cached maps.
@@ -21,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..classes import CLASS_NAMES
@@ -66,8 +67,7 @@ class FrameStep(nn.Module):
             logits4, cache = fused[0], [own4]
         else:
             logits4, cache = m.decode(latents), []
-        probs = F.softmax(m.upsample(logits4), dim=1)
-        return (probs, *cache)
+        return (m.upsample(logits4), *cache)
 
 
 def example_inputs(model: LPN, size: tuple[int, int], slots: int) -> tuple[torch.Tensor, ...]:
@@ -97,7 +97,7 @@ def input_names(model: LPN) -> list[str]:
 
 
 def output_names(model: LPN) -> list[str]:
-    return ["probs"] + [f"cache_s{s}" for s in cache_strides(model)]
+    return ["logits"] + [f"cache_s{s}" for s in cache_strides(model)]
 
 
 def metadata(model: LPN, size: tuple[int, int], slots: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -115,6 +115,7 @@ def metadata(model: LPN, size: tuple[int, int], slots: int, extra: dict[str, Any
             for c, s in zip(cache_channels(model), cache_strides(model), strict=True)
         ],
         "classes": list(CLASS_NAMES),
+        "scores": "logits",  # the first output; exports before it had probabilities
         **(extra or {}),
     }
 

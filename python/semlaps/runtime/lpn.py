@@ -89,6 +89,8 @@ def read_metadata(session: ort.InferenceSession, path: Path) -> dict[str, Any]:
     meta = json.loads(raw)
     if meta.get("format") != ONNX_FORMAT:
         raise ModelError(f"{path}: unknown model format {meta.get('format')!r}")
+    if meta.get("scores", "probabilities") not in ("probabilities", "logits"):
+        raise ModelError(f"{path}: unknown class scores {meta['scores']!r} (expected probabilities or logits)")
     return meta
 
 
@@ -115,6 +117,8 @@ class LPNRuntime:
         self.session = open_session(self.path, device, threads)
         self.meta = read_metadata(self.session, self.path)
         self.size = (int(self.meta["height"]), int(self.meta["width"]))
+        # What the first output holds: exports before logits had the probabilities.
+        self.logits = self.meta.get("scores", "probabilities") == "logits"
         self.slots = int(self.meta["slots"])
         self.levels = self.meta["cache"]
         max_views = self.slots + 1
@@ -198,7 +202,7 @@ class LPNRuntime:
         start = time.perf_counter()
         outputs = self.session.run(None, feed)
         ms = 1000.0 * (time.perf_counter() - start)
-        probs, labels = _core.class_planes_to_pixels(outputs[0][0])
+        probs, labels = _core.class_planes_to_pixels(outputs[0][0], softmax=self.logits)
         used = 1 + min(len(self.buffer), self.views - 1)
         newest = self.buffer[-1].index if self.buffer else None
         if self.views > 1 and (newest is None or index - newest >= self.key_every):

@@ -49,12 +49,22 @@ pub struct ProbabilityImage<'a> {
     pub classes: usize,
 }
 
+/// What a segmentation net's class scores are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scores {
+    /// Probabilities: taken as they are.
+    Probabilities,
+    /// Logits: each pixel's probabilities are their softmax. (onnxruntime's own Softmax
+    /// over the class axis took 48 of the LPN's 76 ms per 320x240 frame.)
+    Logits,
+}
+
 /// A network's class scores as planes (`classes` planes of `pixels` values, as a
-/// segmentation net outputs them) turned into what fusion reads, `classes` values per
-/// pixel, together with each pixel's most likely class (the first of equal scores).
+/// segmentation net outputs them) turned into what fusion reads, `classes` probabilities
+/// per pixel, together with each pixel's most likely class (the first of equal scores).
 /// One pass over the scores, in parallel: numpy's transposing copy and argmax along
 /// the strided axis took 9 ms for a 21x240x320 image.
-pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32>, Vec<u8>)> {
+pub fn class_planes_to_pixels(planes: &[f32], classes: usize, scores: Scores) -> Result<(Vec<f32>, Vec<u8>)> {
     if !(1..=256).contains(&classes) || planes.len() % classes != 0 {
         return Err(Error::invalid(format!("{} scores do not split into {classes} class planes", planes.len())));
     }
@@ -67,20 +77,67 @@ pub fn class_planes_to_pixels(planes: &[f32], classes: usize) -> Result<(Vec<f32
         |(r, (out, lab))| {
             let start = r * RUN;
             let n = lab.len();
+            let plane = |c: usize| &planes[c * pixels + start..c * pixels + start + n];
             let mut best = [f32::NEG_INFINITY; RUN];
             for c in 0..classes {
-                let plane = &planes[c * pixels + start..c * pixels + start + n];
-                for (j, &v) in plane.iter().enumerate() {
-                    out[j * classes + c] = v;
+                for (j, &v) in plane(c).iter().enumerate() {
                     if v > best[j] {
                         best[j] = v;
                         lab[j] = c as u8;
                     }
                 }
             }
+            match scores {
+                Scores::Probabilities => {
+                    for c in 0..classes {
+                        for (j, &v) in plane(c).iter().enumerate() {
+                            out[j * classes + c] = v;
+                        }
+                    }
+                }
+                Scores::Logits => {
+                    // exp(v - max) plane by plane (contiguous, so it vectorises), then each
+                    // pixel's values divided by their sum.
+                    let mut sum = [0f32; RUN];
+                    let mut e = [0f32; RUN];
+                    for c in 0..classes {
+                        for ((e, &v), &m) in e[..n].iter_mut().zip(plane(c)).zip(&best[..n]) {
+                            *e = exp_nonpositive(v - m);
+                        }
+                        for (j, (&e, s)) in e[..n].iter().zip(&mut sum[..n]).enumerate() {
+                            out[j * classes + c] = e;
+                            *s += e;
+                        }
+                    }
+                    for (pixel, &s) in out.chunks_exact_mut(classes).zip(&sum[..n]) {
+                        let inv = 1.0 / s;
+                        pixel.iter_mut().for_each(|p| *p *= inv);
+                    }
+                }
+            }
         },
     );
     Ok((interleaved, labels))
+}
+
+/// e^x for x <= 0 (a logit minus its pixel's largest), branch-free so that it
+/// vectorises: 2^k times a polynomial on the remainder, within 3e-7 (a few float steps); below
+/// -87 (where f32 runs out) it gives about 0. The libm call `f32::exp` compiles to took longer
+/// than everything else in `class_planes_to_pixels`.
+#[inline]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let k = (x * LOG2_E + ROUND) - ROUND;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // exp(r) on |r| <= ln(2)/2: its Taylor series up to r^7 (the rest is below 1e-8).
+    let c = [1.0 / 2.0, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0, 1.0 / 5040.0];
+    let p = 1.0 + r * (1.0 + r * (c[0] + r * (c[1] + r * (c[2] + r * (c[3] + r * (c[4] + r * c[5]))))));
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
 }
 
 /// Partial sums in `bayes_update`: a float sum in one accumulator is a chain of
@@ -619,15 +676,52 @@ mod tests {
         // 3 classes over 2500 pixels (more than one run), with ties and a NaN-free max.
         let (classes, pixels) = (3, 2500);
         let planes: Vec<f32> = (0..classes * pixels).map(|i| ((i * 7919) % 13) as f32).collect();
-        let (probs, labels) = class_planes_to_pixels(&planes, classes).unwrap();
+        let (probs, labels) = class_planes_to_pixels(&planes, classes, Scores::Probabilities).unwrap();
         for p in 0..pixels {
             let scores: Vec<f32> = (0..classes).map(|c| planes[c * pixels + p]).collect();
             assert_eq!(&probs[p * classes..(p + 1) * classes], &scores[..]);
             let max = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
             assert_eq!(labels[p] as usize, scores.iter().position(|&s| s == max).unwrap(), "pixel {p}");
         }
-        assert!(class_planes_to_pixels(&planes[..10], classes).is_err());
-        assert!(class_planes_to_pixels(&planes, 0).is_err());
+        assert!(class_planes_to_pixels(&planes[..10], classes, Scores::Probabilities).is_err());
+        assert!(class_planes_to_pixels(&planes, 0, Scores::Logits).is_err());
+    }
+
+    #[test]
+    fn logit_planes_become_the_softmax_of_each_pixel() {
+        // 21 classes over 3000 pixels, logits from -60 to 60 (and far below the rest).
+        let (classes, pixels) = (21, 3000);
+        let planes: Vec<f32> = (0..classes * pixels)
+            .map(|i| ((i * 7919) % 1201) as f32 * 0.1 - 60.0 - (i % 97 == 0) as u8 as f32 * 1e4)
+            .collect();
+        let (probs, labels) = class_planes_to_pixels(&planes, classes, Scores::Logits).unwrap();
+        let (_, by_scores) = class_planes_to_pixels(&planes, classes, Scores::Probabilities).unwrap();
+        assert_eq!(labels, by_scores, "the softmax keeps the arg-max");
+        for p in 0..pixels {
+            let logits: Vec<f64> = (0..classes).map(|c| planes[c * pixels + p] as f64).collect();
+            let max = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let sum: f64 = logits.iter().map(|l| (l - max).exp()).sum();
+            for c in 0..classes {
+                let want = (logits[c] - max).exp() / sum;
+                let got = probs[p * classes + c] as f64;
+                // Rounding logit - max to f32 moves the exponent by up to 2^-24 of it.
+                let tolerance = 1e-6 + 1.2e-7 * (max - logits[c]);
+                assert!((got - want).abs() <= tolerance * want + 1e-37, "pixel {p} class {c}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_fast_exponential_is_exact_to_float_precision() {
+        for i in 0..=200_000 {
+            let x = -(i as f32) * 0.0005; // 0 down to -100
+            let (got, want) = (exp_nonpositive(x) as f64, (x as f64).exp());
+            if x >= -87.0 {
+                assert!((got - want).abs() <= 3e-7 * want, "exp({x}) = {got}, not {want}");
+            } else {
+                assert!(got <= 1.7e-38, "exp({x}) = {got}");
+            }
+        }
     }
 
     #[test]

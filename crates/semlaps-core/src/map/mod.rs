@@ -22,7 +22,7 @@ mod transfer;
 
 use rustc_hash::FxHashMap;
 
-pub use fusion::{class_planes_to_pixels, FuseUpdate, Fusion, ProbabilityImage};
+pub use fusion::{class_planes_to_pixels, FuseUpdate, Fusion, ProbabilityImage, Scores};
 pub use integrate::Update;
 pub(crate) use mesh::argmax;
 pub use surface::{BlockSurface, Surface, SurfacePoint};
