@@ -5,7 +5,7 @@ end-to-end frame rate, with the LPN on every frame and on every 10th. The frame'
 image read from the map ("labels", on every frame) is timed on its own and left out of
 "no LPN"; the frame rate includes it.
 
-    python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480] [--segconv A.onnx B.onnx]
+    python benches/pipeline.py [--frames 300] [--sizes 320x240 640x480] [--segconv A.onnx B.onnx] [--lpn-parts]
     (after `maturin develop --release`)
 
 With several SegConvNet models, each runs on the same frames, one after the other.
@@ -14,12 +14,13 @@ With several SegConvNet models, each runs on the same frames, one after the othe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
 
-from semlaps.pipeline import STAGES, Mapper, MapperConfig
+from semlaps.pipeline import LPN_STAGES, STAGES, Mapper, MapperConfig
 from semlaps.synthetic import SyntheticSequence
 
 
@@ -29,6 +30,9 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", default=["320x240", "640x480"])
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
     parser.add_argument("--segconv", nargs="+", default=[None], help="SegConvNet ONNX files (default: the shipped one)")
+    parser.add_argument(
+        "--lpn-parts", action="store_true", help="also print the LPN's encoder, re-projection and decoder (profiled)"
+    )
     args = parser.parse_args()
     missing = [m for m in args.segconv if m is not None and not Path(m).is_file()]
     if missing:
@@ -40,7 +44,8 @@ def main() -> None:
         seq = SyntheticSequence(seed=7, frames=args.frames, width=w, height=h, sensor="kinect")
         frames = [seq[i] for i in range(len(seq))]  # rendering is not part of the pipeline
         for key_every, model in ((k, m) for k in (1, 10) for m in args.segconv):
-            mapper = Mapper(MapperConfig(key_every=key_every, threads=args.threads, segconv_model=model))
+            cfg = MapperConfig(key_every=key_every, threads=args.threads, segconv_model=model)
+            mapper = Mapper(dataclasses.replace(cfg, lpn_profile=args.lpn_parts))
             start = time.perf_counter()
             for f in frames:
                 mapper.step(f)
@@ -54,6 +59,10 @@ def main() -> None:
             cells = " ".join(f"{m:9.1f}" for m in medians)
             name = Path(model).name if model else "shipped"
             print(f"{size:8s} {key_every:9d} {cells} {native:9.1f} {total:9.1f} {fps:6.1f}  {name}")
+            if args.lpn_parts:
+                mapper.finish_timing()
+                parts = ", ".join(f"{s.removeprefix('lpn_')} {np.median([r[s] for r in keys]):.1f}" for s in LPN_STAGES)
+                print(f"{'':18s} LPN parts, median ms: {parts}")
 
 
 if __name__ == "__main__":

@@ -234,6 +234,60 @@ def test_exports_with_probabilities_still_run_and_give_the_same_labels(trained, 
         LPNRuntime(old)
 
 
+def test_profiled_steps_split_into_encoder_reprojection_and_decoder():
+    """Node records of two runs, named as torch's exporter names an LPN's nodes: each run's
+    time per part, the graph's own operations by where they run."""
+    from semlaps.runtime.lpn import part_times
+
+    def node(ts, dur, name):
+        return {"cat": "Node", "ts": ts, "dur": dur, "name": f"{name}_kernel_time"}
+
+    run = [
+        node(1, 100, "/Sub"),  # the input's normalisation: encoder
+        node(2, 2000, "/stages.0/stages.0.0/Conv"),
+        node(3, 300, "/ssma.0/Mul"),
+        node(4, 400, "/latent.2/latent.2.0/Conv"),
+        node(5, 50, "/decoder/Resize"),  # the decoder starts on the coarse level ...
+        node(6, 700, "/GridSample_3"),  # ... while a finer one is still re-projected
+        node(7, 60, "/Add_5"),
+        node(8, 500, "/decoder/head/head.1/Conv"),
+        node(9, 80, "logits_nchwc"),  # the logits' upsampling
+    ]
+    events = [{"cat": "Session", "name": "model_run", "ts": 0, "dur": 20}, *run]
+    events += [{"cat": "Session", "name": "model_run", "ts": 100, "dur": 10}, node(101, 1000, "/stages.2/Conv")]
+    first, second = part_times(events)
+    assert first == {"encoder": 2.8, "reprojection": 0.76, "decoder": 0.63}
+    assert second == {"encoder": 1.0, "reprojection": 0.0, "decoder": 0.0}
+
+
+def test_the_pipeline_times_the_lpns_parts_when_asked(tmp_path):
+    """`lpn_profile`: every key-frame's LPN time split as in the paper's table, in the
+    timing rows, the summary and the printed table; without it none of that."""
+    from semlaps.cli_run import timing_table
+    from semlaps.pipeline import LPN_STAGES, Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=3, frames=12, width=160, height=120, sensor="kinect")
+    mapper = Mapper(MapperConfig(key_every=4, lpn_profile=True, segconv=False))
+    for i in range(len(seq)):
+        mapper.step(seq[i])
+    summary = mapper.timing_summary()
+    keys = [r for r in mapper.timings if r["key_frame"]]
+    assert len(keys) == 3
+    for r in keys:
+        parts = [r[s] for s in LPN_STAGES]
+        # The kernels' time: all of a step but onnxruntime's own overhead, and less than
+        # the stage, which also prepares the inputs and takes the softmax.
+        assert min(parts) > 0 and 0.5 * r["lpn"] < sum(parts) < r["lpn"], r
+    assert all(r[s] == 0 for r in mapper.timings if not r["key_frame"] for s in LPN_STAGES)
+    table = timing_table(summary)
+    assert "  encoder" in table and "  reprojection" in table and "  decoder" in table
+    plain = Mapper(MapperConfig(key_every=4, segconv=False))
+    plain.step(seq[0])
+    assert "key:lpn_encoder" not in plain.timing_summary() and "encoder" not in timing_table(plain.timing_summary())
+    with pytest.raises(ValueError, match="profile=True"):
+        plain.runtime.part_times()
+
+
 def test_runtime_resets_when_the_pose_jumps(trained, tmp_path):
     path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
     rt = LPNRuntime(path, key_every=1)

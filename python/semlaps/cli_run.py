@@ -13,7 +13,7 @@ import numpy as np
 from . import recipes
 from .cli_common import CliError, add_parallel_arguments
 from .datasets import LAYOUTS, DatasetError, open_dataset
-from .pipeline import STAGES, MapperConfig
+from .pipeline import LPN_STAGES, STAGES, MapperConfig
 
 
 def config_from_args(args: argparse.Namespace, base: MapperConfig | None = None) -> MapperConfig:
@@ -97,15 +97,18 @@ def open_run_dataset(args: argparse.Namespace):
 
 
 def timing_table(timing: dict[str, dict[str, float]]) -> str:
-    lines = [f"{'stage':12s} {'median ms':>10s} {'p90 ms':>8s}   (key-frames)"]
+    lines = [f"{'stage':14s} {'median ms':>10s} {'p90 ms':>8s}   (key-frames)"]
     for stage in (*STAGES, "total"):
-        t = timing.get(f"key:{stage}")
-        if t:
-            lines.append(f"{stage:12s} {t['median_ms']:10.1f} {t['p90_ms']:8.1f}")
+        # The LPN's parts (with lpn_profile) go under it.
+        for name in [stage] + ([s for s in LPN_STAGES if f"key:{s}" in timing] if stage == "lpn" else []):
+            t = timing.get(f"key:{name}")
+            if t:
+                label = name if name == stage else "  " + name.removeprefix("lpn_")
+                lines.append(f"{label:14s} {t['median_ms']:10.1f} {t['p90_ms']:8.1f}")
     every = timing.get("all:total")
     if every:
         hz = 1000.0 / every["median_ms"] if every["median_ms"] > 0 else float("inf")
-        lines.append(f"{'all frames':12s} {every['median_ms']:10.1f} {every['p90_ms']:8.1f}   ({hz:.1f} Hz median)")
+        lines.append(f"{'all frames':14s} {every['median_ms']:10.1f} {every['p90_ms']:8.1f}   ({hz:.1f} Hz median)")
     return "\n".join(lines)
 
 

@@ -39,6 +39,8 @@ from .meshes import write_mesh
 from .segments import MapSegments, TooFewSegments, map_segments
 
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
+#: The LPN's parts, timed with `lpn_profile` (the paper's LPN timing table).
+LPN_STAGES = ("lpn_encoder", "lpn_reprojection", "lpn_decoder")
 
 
 @dataclass
@@ -55,6 +57,7 @@ class MapperConfig:
     lpn_model: str | None = None  # default: the shipped demo model
     lpn_views: int = 3
     lpn_key_every: int = 20  # frames between the LPN's cached prior views
+    lpn_profile: bool = False  # also time the LPN's encoder, re-projection and decoder (onnxruntime's profiler)
     device: str = "cpu"
     threads: int | None = None
     oracle_labels: bool = False  # fuse the dataset's own labels instead of the LPN's
@@ -129,6 +132,7 @@ class Mapper:
                 key_every=cfg.lpn_key_every,
                 device=cfg.device,
                 threads=cfg.threads,
+                profile=cfg.lpn_profile,
             )
         self.refiner = None
         if cfg.segconv and cfg.qpos:
@@ -137,6 +141,7 @@ class Mapper:
             self.refiner = IncrementalSegConv(SegConvRuntime(cfg.segconv_model, cfg.device, cfg.threads))
         self.refined: Refined | None = None
         self.timings: list[dict[str, float]] = []
+        self._lpn_rows: list[dict[str, float]] = []  # the timing rows of the frames the LPN ran on
         self._frames = 0
         self._key_frames = 0
         self._last_key: tuple[int, np.ndarray] | None = None  # the last key-frame: its place in the sequence, its pose
@@ -192,6 +197,8 @@ class Mapper:
         # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
         ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
+        if key and self.runtime is not None:
+            self._lpn_rows.append(self.timings[-1])
         return FrameResult(frame.index, key, labels, lpn_labels, ms)
 
     def _is_key_frame(self, pose: np.ndarray) -> bool:
@@ -265,12 +272,24 @@ class Mapper:
         axis = int(np.argmax(np.abs(self._camera_up)))
         return ("" if self._camera_up[axis] > 0 else "-") + "xyz"[axis]
 
+    def finish_timing(self) -> None:
+        """With `lpn_profile`: adds the LPN's parts (`LPN_STAGES`) to the timing rows. This
+        ends the profiling, so frames mapped after it have none; it is done when the outputs
+        are written and for `timing_summary`."""
+        if not self.config.lpn_profile or self.runtime is None or (self.timings and LPN_STAGES[0] in self.timings[0]):
+            return
+        for row in self.timings:
+            row.update(dict.fromkeys(LPN_STAGES, 0.0))
+        for row, parts in zip(self._lpn_rows, self.runtime.part_times(), strict=False):
+            row.update({f"lpn_{name}": ms for name, ms in parts.items()})
+
     def timing_summary(self) -> dict[str, dict[str, float]]:
         """Median and 90th percentile ms per stage, over all frames and over key-frames."""
+        self.finish_timing()
         out = {}
         for subset, rows in (("all", self.timings), ("key", [r for r in self.timings if r["key_frame"]])):
-            for stage in (*STAGES, "total"):
-                values = [r[stage] for r in rows]
+            for stage in (*STAGES, *LPN_STAGES, "total"):
+                values = [r[stage] for r in rows if stage in r]
                 if values:
                     out[f"{subset}:{stage}"] = {
                         "median_ms": float(np.median(values)),
@@ -354,6 +373,7 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
             extra = {"refined_centers": r.centers, "refined_labels": r.voxel_labels,
                      "segment_ids": r.ids, "segment_labels": r.segment_labels}  # fmt: skip
         np.savez_compressed(run / "segments.npz", voxels=voxels, segments=seg, **extra)
+    mapper.finish_timing()
     if mapper.timings:
         with open(run / "timing.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(mapper.timings[0]))

@@ -12,6 +12,8 @@ not describe the scene in front of the camera.
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -64,14 +66,20 @@ def available_providers(device: str = "cpu") -> list[str]:
     return ["CPUExecutionProvider"]
 
 
-def open_session(path: Path, device: str = "cpu", threads: int | None = None) -> ort.InferenceSession:
-    """An onnxruntime session for the model at `path`, or ModelError saying why not."""
+def open_session(
+    path: Path, device: str = "cpu", threads: int | None = None, profile_prefix: str | None = None
+) -> ort.InferenceSession:
+    """An onnxruntime session for the model at `path`, or ModelError saying why not; with
+    `profile_prefix`, onnxruntime's profiler records every node of every run."""
     if not path.is_file():
         raise ModelError(f"{path}: model file not found")
     options = ort.SessionOptions()
     options.log_severity_level = 3  # the splat warp's If nodes make ORT warn about shapes
     if threads is not None:
         options.intra_op_num_threads = threads
+    if profile_prefix is not None:
+        options.enable_profiling = True
+        options.profile_file_prefix = profile_prefix
     # ORT threads spin within a run (many small ops) but stop when it returns: spinning on
     # after it took the cores from the native stages (fusion, QPOS) that come next, and
     # no spinning at all slowed the LPN (benches/pipeline.py, 2 cores).
@@ -80,6 +88,48 @@ def open_session(path: Path, device: str = "cpu", threads: int | None = None) ->
         return ort.InferenceSession(str(path), options, providers=available_providers(device))
     except Exception as e:  # onnxruntime raises its own exception types for bad files
         raise ModelError(f"{path}: cannot load the model ({e})") from e
+
+
+#: The parts of an LPN step that `LPNRuntime.part_times` tells apart, as in the paper's
+#: timing table: the frame's own encoders (with SSMA, ASPP and the latent projections),
+#: the re-projection of the prior views' features and their averaging, and the decoder.
+LPN_PARTS = ("encoder", "reprojection", "decoder")
+_ENCODER_MODULES = ("rgb", "depth", "stages", "ssma", "aspp", "latent")
+
+
+def part_times(events: list[dict[str, Any]]) -> list[dict[str, float]]:
+    """ms per part (`LPN_PARTS`) of each run in an onnxruntime profile of an LPN export.
+    Nodes are told apart by the module path torch gives their names (/stages.0/...,
+    /decoder/...). The graph's own operations (no module) are the re-projection and the
+    averaging, but for those that run before the first encoder node (the input's
+    normalisation) or after the last decoder node (the logits' upsampling). The decoder
+    starts on the coarse level while finer levels are still being re-projected, so the
+    order alone does not tell them apart."""
+    runs = sorted((e["ts"], e["ts"] + e["dur"]) for e in events if e.get("name") == "model_run")
+    nodes = sorted((e["ts"], e["dur"], e["name"]) for e in events if e.get("cat") == "Node")
+    out = []
+    k = 0
+    for start, end in runs:
+        while k < len(nodes) and nodes[k][0] < start:
+            k += 1
+        run = []
+        while k < len(nodes) and nodes[k][0] <= end:
+            run.append(nodes[k])
+            k += 1
+        module = [n[2].split("/")[1].split(".")[0] if n[2].count("/") > 1 else "" for n in run]
+        first_encoder = min((i for i, m in enumerate(module) if m in _ENCODER_MODULES), default=len(run))
+        last_decoder = max((i for i, m in enumerate(module) if m == "decoder"), default=len(run))
+        ms = dict.fromkeys(LPN_PARTS, 0.0)
+        for i, ((_, dur, _), m) in enumerate(zip(run, module, strict=True)):
+            if m in _ENCODER_MODULES or (not m and i < first_encoder):
+                part = "encoder"
+            elif m == "decoder" or (not m and i > last_decoder):
+                part = "decoder"
+            else:
+                part = "reprojection"
+            ms[part] += dur / 1000.0
+        out.append(ms)
+    return out
 
 
 def read_metadata(session: ort.InferenceSession, path: Path) -> dict[str, Any]:
@@ -99,7 +149,8 @@ class LPNRuntime:
 
     views: views per prediction (the frame itself + up to views-1 prior key-frames);
     default 3 (LPN-M3, the paper's default), at most the model's slots + 1. A
-    single-view model always uses 1.
+    single-view model always uses 1. profile: record how long each part of every step
+    takes (onnxruntime's profiler, which keeps every node's record until `part_times`).
     """
 
     def __init__(
@@ -112,9 +163,13 @@ class LPNRuntime:
         max_jump_deg: float = 30.0,
         device: str = "cpu",
         threads: int | None = None,
+        profile: bool = False,
     ):
         self.path = Path(model) if model is not None else DEFAULT_MODEL
-        self.session = open_session(self.path, device, threads)
+        self._profile_dir = tempfile.mkdtemp(prefix="semlaps-lpn-profile-") if profile else None
+        prefix = None if self._profile_dir is None else str(Path(self._profile_dir) / "lpn")
+        self.session = open_session(self.path, device, threads, prefix)
+        self._part_times: list[dict[str, float]] | None = None
         self.meta = read_metadata(self.session, self.path)
         self.size = (int(self.meta["height"]), int(self.meta["width"]))
         # What the first output holds: exports before logits had the probabilities.
@@ -139,6 +194,20 @@ class LPNRuntime:
     @property
     def name(self) -> str:
         return str(self.meta["name"])
+
+    def part_times(self) -> list[dict[str, float]]:
+        """With `profile`: ms per part (`LPN_PARTS`) of every step so far, in order. The
+        first call ends the profiling (onnxruntime cannot resume it), so later steps are
+        not recorded; later calls return the same list."""
+        if self._profile_dir is None:
+            raise ValueError("part_times needs an LPNRuntime made with profile=True")
+        if self._part_times is None:
+            path = Path(self.session.end_profiling())
+            try:
+                self._part_times = part_times(json.loads(path.read_text()))
+            finally:
+                shutil.rmtree(self._profile_dir, ignore_errors=True)
+        return self._part_times
 
     def reset(self) -> None:
         self.buffer.clear()
