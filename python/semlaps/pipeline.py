@@ -142,6 +142,7 @@ class Mapper:
         self.refined: Refined | None = None
         self.timings: list[dict[str, float]] = []
         self._lpn_rows: list[dict[str, float]] = []  # the timing rows of the frames the LPN ran on
+        self._lpn_parts_added = False
         self._frames = 0
         self._key_frames = 0
         self._last_key: tuple[int, np.ndarray] | None = None  # the last key-frame: its place in the sequence, its pose
@@ -276,8 +277,9 @@ class Mapper:
         """With `lpn_profile`: adds the LPN's parts (`LPN_STAGES`) to the timing rows. This
         ends the profiling, so frames mapped after it have none; it is done when the outputs
         are written and for `timing_summary`."""
-        if not self.config.lpn_profile or self.runtime is None or (self.timings and LPN_STAGES[0] in self.timings[0]):
+        if not self.config.lpn_profile or self.runtime is None or self._lpn_parts_added or not self.timings:
             return
+        self._lpn_parts_added = True
         for row in self.timings:
             row.update(dict.fromkeys(LPN_STAGES, 0.0))
         for row, parts in zip(self._lpn_rows, self.runtime.part_times(), strict=False):
