@@ -99,11 +99,12 @@ def open_run_dataset(args: argparse.Namespace):
 def timing_table(timing: dict[str, dict[str, float]]) -> str:
     lines = [f"{'stage':14s} {'median ms':>10s} {'p90 ms':>8s}   (key-frames)"]
     for stage in (*STAGES, "total"):
-        # The LPN's parts (with lpn_profile) go under it.
-        for name in [stage] + ([s for s in LPN_STAGES if f"key:{s}" in timing] if stage == "lpn" else []):
+        rows = [(stage, stage)]
+        if stage == "lpn":  # its parts (with lpn_profile) go under it
+            rows += [("  " + s.removeprefix("lpn_"), s) for s in LPN_STAGES]
+        for label, name in rows:
             t = timing.get(f"key:{name}")
             if t:
-                label = name if name == stage else "  " + name.removeprefix("lpn_")
                 lines.append(f"{label:14s} {t['median_ms']:10.1f} {t['p90_ms']:8.1f}")
     every = timing.get("all:total")
     if every:

@@ -3,8 +3,8 @@ whole sequence with its outputs on disk.
 
 Per frame the depth (+ colour) is integrated into the voxel map. On key-frames (every
 `key_every` frames, and sooner where the camera moved `key_move_m` or turned
-`key_turn_deg` since the last one) the LPN labels the frame (sequentially, reusing its cached prior
-views), the probabilities are fused into the map, and QPOS follows the map's changed
+`key_turn_deg` since the last one) the LPN labels the frame (sequentially, reusing its
+cached prior views), the probabilities are fused into the map, and QPOS follows the map's changed
 blocks incrementally, and SegConvNet refines the segments' labels, re-running only
 what the changed segments affect. Every frame, key-frame or not, then gets a 2D label
 image read from the map where its depth lands (SegConvNet's labels where refined, else
@@ -280,9 +280,12 @@ class Mapper:
         if not self.config.lpn_profile or self.runtime is None or self._lpn_parts_added or not self.timings:
             return
         self._lpn_parts_added = True
+        profiled = self.runtime.part_times()
+        if len(profiled) != len(self._lpn_rows):
+            return  # a step failed after the LPN ran: which part is whose is not known
         for row in self.timings:
             row.update(dict.fromkeys(LPN_STAGES, 0.0))
-        for row, parts in zip(self._lpn_rows, self.runtime.part_times(), strict=False):
+        for row, parts in zip(self._lpn_rows, profiled, strict=True):
             row.update({f"lpn_{name}": ms for name, ms in parts.items()})
 
     def timing_summary(self) -> dict[str, dict[str, float]]:

@@ -62,8 +62,8 @@ pub enum Scores {
 /// A network's class scores as planes (`classes` planes of `pixels` values, as a
 /// segmentation net outputs them) turned into what fusion reads, `classes` probabilities
 /// per pixel, together with each pixel's most likely class (the first of equal scores).
-/// One pass over the scores, in parallel: numpy's transposing copy and argmax along
-/// the strided axis took 9 ms for a 21x240x320 image.
+/// Natively, in parallel over runs of pixels that stay in cache: numpy's transposing
+/// copy and argmax along the strided axis took 9 ms for a 21x240x320 image.
 pub fn class_planes_to_pixels(planes: &[f32], classes: usize, scores: Scores) -> Result<(Vec<f32>, Vec<u8>)> {
     if !(1..=256).contains(&classes) || planes.len() % classes != 0 {
         return Err(Error::invalid(format!("{} scores do not split into {classes} class planes", planes.len())));
