@@ -5,8 +5,8 @@
 use rayon::prelude::*;
 
 use super::{
-    argmax, blocks_in_image_order, nearest_pixel, prefetch, Block, BlockKey, LabelStore, MapConfig, VoxelMap,
-    BLOCK_SIDE, BLOCK_VOXELS,
+    argmax, blocks_in_image_order, has_avx2_fma, nearest_pixel, prefetch, Block, BlockKey, LabelStore, MapConfig,
+    VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
 };
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
@@ -71,73 +71,135 @@ pub fn class_planes_to_pixels(planes: &[f32], classes: usize, scores: Scores) ->
     let pixels = planes.len() / classes;
     let mut interleaved = vec![0f32; planes.len()];
     let mut labels = vec![0u8; pixels];
-    // Runs of pixels small enough that a run's interleaved scores stay in cache.
-    const RUN: usize = 1024;
-    interleaved.par_chunks_mut(RUN * classes).zip(labels.par_chunks_mut(RUN)).enumerate().for_each(
-        |(r, (out, lab))| {
-            let start = r * RUN;
-            let n = lab.len();
-            let plane = |c: usize| &planes[c * pixels + start..c * pixels + start + n];
-            let mut best = [f32::NEG_INFINITY; RUN];
-            for c in 0..classes {
-                for (j, &v) in plane(c).iter().enumerate() {
-                    if v > best[j] {
-                        best[j] = v;
-                        lab[j] = c as u8;
-                    }
-                }
+    let avx2 = has_avx2_fma();
+    interleaved.par_chunks_mut(PIXEL_RUN * classes).zip(labels.par_chunks_mut(PIXEL_RUN)).enumerate().for_each_init(
+        Vec::new,
+        |scratch, (r, (out, lab))| {
+            let run = PlaneRun { planes, pixels, classes, start: r * PIXEL_RUN };
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2 and FMA (`has_avx2_fma`).
+                return unsafe { run.write_avx2(out, lab, scores, scratch) };
             }
-            match scores {
-                Scores::Probabilities => {
-                    for c in 0..classes {
-                        for (j, &v) in plane(c).iter().enumerate() {
-                            out[j * classes + c] = v;
-                        }
-                    }
-                }
-                Scores::Logits => {
-                    // exp(v - max) plane by plane (contiguous, so it vectorises), then each
-                    // pixel's values divided by their sum.
-                    let mut sum = [0f32; RUN];
-                    let mut e = [0f32; RUN];
-                    for c in 0..classes {
-                        for ((e, &v), &m) in e[..n].iter_mut().zip(plane(c)).zip(&best[..n]) {
-                            *e = exp_nonpositive(v - m);
-                        }
-                        for (j, (&e, s)) in e[..n].iter().zip(&mut sum[..n]).enumerate() {
-                            out[j * classes + c] = e;
-                            *s += e;
-                        }
-                    }
-                    for (pixel, &s) in out.chunks_exact_mut(classes).zip(&sum[..n]) {
-                        let inv = 1.0 / s;
-                        pixel.iter_mut().for_each(|p| *p *= inv);
-                    }
-                }
-            }
+            let _ = avx2;
+            run.write(out, lab, scores, scratch)
         },
     );
     Ok((interleaved, labels))
 }
 
+/// Pixels per run of `class_planes_to_pixels`: a run's scores, its interleaved output
+/// (21 classes: 11 KB) and its scratch stay in the first-level cache, so the strided
+/// writes of the transpose cost little (1024 pixels per run took twice as long).
+const PIXEL_RUN: usize = 128;
+
+/// One run of pixels of `class_planes_to_pixels`, from pixel `start` on.
+struct PlaneRun<'a> {
+    planes: &'a [f32],
+    pixels: usize,
+    classes: usize,
+    start: usize,
+}
+
+impl PlaneRun<'_> {
+    /// Class `c`'s scores of this run's pixels (`n` of them).
+    #[inline(always)]
+    fn plane(&self, c: usize, n: usize) -> &[f32] {
+        let at = c * self.pixels + self.start;
+        &self.planes[at..at + n]
+    }
+
+    /// Writes the run's pixels into `out` (interleaved) and their classes into `labels`.
+    /// Every loop runs along the pixels of one plane, without branches, so that it
+    /// vectorises: first each pixel's largest score, then the first class that reaches
+    /// it (the classes taken from the last to the first), then, for logits, exp(score -
+    /// largest) and its sum into `scratch`, plane by plane; only the last loop writes
+    /// across the planes. (A branch per class and pixel to keep the arg-max took more
+    /// than half of the time when the scores are probabilities.)
+    #[inline(always)]
+    fn write(&self, out: &mut [f32], labels: &mut [u8], scores: Scores, scratch: &mut Vec<f32>) {
+        let (n, classes) = (labels.len(), self.classes);
+        let mut best = [f32::NEG_INFINITY; PIXEL_RUN];
+        for c in 0..classes {
+            for (b, &v) in best[..n].iter_mut().zip(self.plane(c, n)) {
+                *b = if v > *b { v } else { *b };
+            }
+        }
+        // u32, the width of the scores, so that the selects pair up lane by lane.
+        let mut first = [0u32; PIXEL_RUN];
+        for c in (0..classes).rev() {
+            for ((f, &b), &v) in first[..n].iter_mut().zip(&best[..n]).zip(self.plane(c, n)) {
+                *f = if v == b { c as u32 } else { *f };
+            }
+        }
+        for (l, &f) in labels.iter_mut().zip(&first[..n]) {
+            *l = f as u8;
+        }
+        match scores {
+            Scores::Probabilities => {
+                for c in 0..classes {
+                    for (j, &v) in self.plane(c, n).iter().enumerate() {
+                        out[j * classes + c] = v;
+                    }
+                }
+            }
+            Scores::Logits => {
+                scratch.resize(classes * PIXEL_RUN, 0.0);
+                let mut sum = [0f32; PIXEL_RUN];
+                for c in 0..classes {
+                    let e = &mut scratch[c * PIXEL_RUN..c * PIXEL_RUN + n];
+                    for ((e, &v), &m) in e.iter_mut().zip(self.plane(c, n)).zip(&best[..n]) {
+                        *e = exp_nonpositive(v - m);
+                    }
+                    for (s, &e) in sum[..n].iter_mut().zip(e.iter()) {
+                        *s += e;
+                    }
+                }
+                let mut inverse = [0f32; PIXEL_RUN];
+                for (i, &s) in inverse[..n].iter_mut().zip(&sum[..n]) {
+                    *i = 1.0 / s;
+                }
+                for c in 0..classes {
+                    let e = &scratch[c * PIXEL_RUN..c * PIXEL_RUN + n];
+                    for (j, (&e, &i)) in e.iter().zip(&inverse[..n]).enumerate() {
+                        out[j * classes + c] = e * i;
+                    }
+                }
+            }
+        }
+    }
+
+    /// `write` built for AVX2 and FMA (the same arithmetic, eight lanes wide).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn write_avx2(&self, out: &mut [f32], labels: &mut [u8], scores: Scores, scratch: &mut Vec<f32>) {
+        self.write(out, labels, scores, scratch)
+    }
+}
+
 /// e^x for x <= 0 (a logit minus its pixel's largest), branch-free so that it
 /// vectorises: 2^k times a polynomial on the remainder, within 3e-7 (a few float steps); below
 /// -87 (where f32 runs out) it gives about 0. The libm call `f32::exp` compiles to took longer
-/// than everything else in `class_planes_to_pixels`.
-#[inline]
+/// than everything else in `class_planes_to_pixels`. k is read from the bits of the sum
+/// that rounds it, not converted from float: Rust's saturating float-to-int conversion
+/// took more than half of the time.
+#[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer.
+    // Adding 1.5 * 2^23 rounds to the nearest integer, which is then the low bits of the
+    // sum (its exponent is fixed for any sum within 2^22 of it).
     const ROUND: f32 = 12_582_912.0;
-    let x = x.max(-87.0);
-    let k = (x * LOG2_E + ROUND) - ROUND;
+    let x = if x > -87.0 { x } else { -87.0 }; // also NaN -> -87
+    let rounded = x * LOG2_E + ROUND;
+    let k = rounded - ROUND;
+    let k_bits = rounded.to_bits().wrapping_sub(ROUND.to_bits()); // k as i32, in two's complement
     let r = (x - k * LN2_HI) - k * LN2_LO;
     // exp(r) on |r| <= ln(2)/2: its Taylor series up to r^7 (the rest is below 1e-8).
     let c = [1.0 / 2.0, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0, 1.0 / 5040.0];
     let p = 1.0 + r * (1.0 + r * (c[0] + r * (c[1] + r * (c[2] + r * (c[3] + r * (c[4] + r * c[5]))))));
-    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    p * f32::from_bits(k_bits.wrapping_add(127) << 23)
 }
 
 /// Partial sums in `bayes_update`: a float sum in one accumulator is a chain of
@@ -707,6 +769,28 @@ mod tests {
                 // Rounding logit - max to f32 moves the exponent by up to 2^-24 of it.
                 let tolerance = 1e-6 + 1.2e-7 * (max - logits[c]);
                 assert!((got - want).abs() <= tolerance * want + 1e-37, "pixel {p} class {c}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_avx2_build_of_a_run_gives_the_same_bits() {
+        if !has_avx2_fma() {
+            return; // nothing to compare on this CPU
+        }
+        let (classes, pixels) = (21, 3 * PIXEL_RUN + 17);
+        let planes: Vec<f32> = (0..classes * pixels).map(|i| ((i * 7919) % 1201) as f32 * 0.1 - 60.0).collect();
+        for scores in [Scores::Probabilities, Scores::Logits] {
+            for start in [0, 3 * PIXEL_RUN] {
+                let n = PIXEL_RUN.min(pixels - start);
+                let run = PlaneRun { planes: &planes, pixels, classes, start };
+                let (mut out, mut labels, mut scratch) = (vec![0f32; n * classes], vec![0u8; n], Vec::new());
+                run.write(&mut out, &mut labels, scores, &mut scratch);
+                let (mut out2, mut labels2) = (vec![0f32; n * classes], vec![0u8; n]);
+                // SAFETY: the CPU has AVX2 and FMA (checked above).
+                unsafe { run.write_avx2(&mut out2, &mut labels2, scores, &mut scratch) };
+                assert_eq!(labels, labels2);
+                assert!(out.iter().zip(&out2).all(|(a, b)| a.to_bits() == b.to_bits()), "{scores:?} from {start}");
             }
         }
     }

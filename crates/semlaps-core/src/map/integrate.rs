@@ -4,7 +4,8 @@ use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
 use super::{
-    blocks_in_image_order, prefetch, voxel_index, Block, BlockKey, MapConfig, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS,
+    blocks_in_image_order, has_avx2_fma, prefetch, voxel_index, Block, BlockKey, MapConfig, VoxelMap, BLOCK_SIDE,
+    BLOCK_VOXELS,
 };
 use crate::camera::{Intrinsics, Pose};
 use crate::{Error, Result};
@@ -56,16 +57,6 @@ fn farthest_valid(depth: &[f32], dmin: f32, dmax: f32) -> f32 {
         }
     }
     rest.iter().chain(&lanes).fold(1e-3, |far, &d| if d >= dmin && d <= dmax && d > far { d } else { far })
-}
-
-/// Whether the CPU has AVX2 and FMA, for which a block's update is also built: the
-/// projection of a block's voxels then runs eight lanes wide (a fifth fewer instructions
-/// per frame at 1 cm voxels).
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// What integrating one frame reads, shared by the blocks.

@@ -215,6 +215,17 @@ impl Block {
     }
 }
 
+/// Whether the CPU has AVX2 and FMA, for which the hottest loops are also built (a
+/// block's integration, the class planes' softmax): they then run eight lanes wide
+/// instead of four. The arithmetic stays the same (Rust fuses no multiply-add itself),
+/// so both builds give the same bits.
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// A hint that `value` is read soon (nothing where the target has no such instruction).
 #[inline(always)]
 pub(crate) fn prefetch<T>(value: &T) {
