@@ -184,6 +184,70 @@ def test_onnx_matches_torch(trained, tmp_path, warp):
         np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-5)
 
 
+def _grid_sample_model(channels: int, size: tuple[int, int], out: tuple[int, int]):
+    """A graph of two GridSample nodes on x (n, C, H, W) at grid (n, h, w, 2), n dynamic:
+    bilinear (what the warp samples features with) and nearest."""
+    from onnx import TensorProto, helper
+
+    (h, w), (oh, ow) = size, out
+    nodes = [
+        helper.make_node("GridSample", ["x", "grid"], [name], name=name, align_corners=1, mode=mode,
+                         padding_mode="zeros")
+        for name, mode in (("bilinear", "bilinear"), ("nearest", "nearest"))
+    ]  # fmt: skip
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [
+            helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", channels, h, w]),
+            helper.make_tensor_value_info("grid", TensorProto.FLOAT, ["n", oh, ow, 2]),
+        ],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["n", channels, oh, ow]) for n in ("bilinear", "nearest")],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+
+
+def test_bilinear_grid_samples_become_gathers_with_the_same_values():
+    """The rewrite gives onnxruntime's own GridSample values, for one view and several,
+    samples off the map (zero padding) and on its corners included; nearest stays."""
+    import onnx
+    import onnxruntime as ort
+
+    from semlaps.models.gather_sampling import replace_grid_samples
+
+    model = _grid_sample_model(5, (7, 9), (4, 6))
+    rewritten = onnx.ModelProto()
+    rewritten.CopyFrom(model)
+    assert replace_grid_samples(rewritten) == 1
+    onnx.checker.check_model(rewritten, full_check=True)
+    ops = [n.op_type for n in rewritten.graph.node]
+    assert ops.count("GridSample") == 1 and "Gather" in ops
+    assert replace_grid_samples(rewritten) == 0, "nothing left to rewrite"
+    ours, theirs = (ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+                    for m in (rewritten, model))  # fmt: skip
+    rng = np.random.default_rng(3)
+    for n in (1, 3):
+        feed = {
+            "x": rng.normal(size=(n, 5, 7, 9)).astype(np.float32),
+            "grid": rng.uniform(-1.3, 1.3, size=(n, 4, 6, 2)).astype(np.float32),
+        }
+        # Corners, just off an edge, and far off the map.
+        feed["grid"][0, 0] = [[-1, -1], [1, 1], [-1, 1], [1.0001, 0], [2.5, 0], [0, -3]]
+        got, want = ours.run(None, feed), theirs.run(None, feed)
+        assert np.abs(got[0] - want[0]).max() < 1e-5
+        np.testing.assert_array_equal(got[1], want[1])
+        assert (got[0][0, :, 0, 4:] == 0).all() and (got[0][0, :, 0, :4] != 0).all()
+
+
+def test_the_shipped_lpn_samples_its_prior_views_by_gathers():
+    import onnx
+
+    from semlaps.models.gather_sampling import replace_grid_samples
+    from semlaps.runtime.lpn import DEFAULT_MODEL
+
+    assert replace_grid_samples(onnx.load(str(DEFAULT_MODEL))) == 0
+
+
 def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
     model = load_model(trained / "last.pt")
     path = export_onnx(model, tmp_path / "lpn.onnx", SIZE, slots=2)

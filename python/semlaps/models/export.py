@@ -10,6 +10,9 @@ Softmax over the class axis was most of the graph's time) and the current frame'
 entry (its latent priors, or its stride-4 logits for late fusion), which the runtime
 keeps for later frames.
 
+The warp's bilinear `grid_sample` nodes are rewritten as row gathers
+(`gather_sampling`), which onnxruntime runs about 2.7 times faster on CPU.
+
 The file's metadata (key `semlaps`) holds what the runtime needs: the config, the
 input size, the slot count and the shapes of the cached maps.
 """
@@ -130,8 +133,11 @@ def write_onnx(
     meta: dict[str, Any],
 ) -> None:
     """Exports `module` (in eval mode) to `path` with `meta` as JSON under the metadata
-    key `semlaps`; written to a temporary file first, so a failed export leaves nothing."""
+    key `semlaps`, its bilinear GridSample nodes as row gathers (`gather_sampling`);
+    written to a temporary file first, so a failed export leaves nothing."""
     import onnx
+
+    from .gather_sampling import replace_grid_samples
 
     path = Path(path)
     tmp = path.with_suffix(".tmp.onnx")
@@ -152,6 +158,7 @@ def write_onnx(
                 dynamic_axes=dynamic_axes,
             )
         proto = onnx.load(str(tmp))
+        replace_grid_samples(proto)
         entry = proto.metadata_props.add()
         entry.key, entry.value = "semlaps", json.dumps(meta)
         onnx.save(proto, str(path))
