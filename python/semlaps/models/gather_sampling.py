@@ -1,12 +1,11 @@
 """An ONNX graph pass: bilinear GridSample nodes rewritten as four row gathers.
 
 The LPN's backward warp samples the prior views' feature maps with `grid_sample`. On
-CPU, onnxruntime's GridSample kernel reads the channels of each sample one plane after
-the other; re-projecting the two prior views of the shipped LPN took 7.6 ms per frame
-that way (320x240). The same bilinear sampling as Gather on the maps laid out as rows of
-channels (N*H*W, C), four corners weighted and summed, took 2.8 ms, side by side on the
-same inputs. The result agrees to float rounding (the four products are summed in
-another order).
+CPU, onnxruntime's GridSample kernel took 7.6 ms to sample the three feature levels of
+two prior views (the shapes of the shipped LPN at 320x240). The same bilinear sampling
+as Gather on the maps laid out as rows of channels (N*H*W, C), four corners weighted
+and summed, took 2.8 ms, side by side on the same inputs. The result agrees to float
+rounding (the four products are summed in another order).
 
 Only nodes with mode "bilinear", padding "zeros" and align_corners=1 (what the warp
 exports) are rewritten; other GridSample nodes stay as they are.
