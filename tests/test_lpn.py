@@ -239,6 +239,26 @@ def test_bilinear_grid_samples_become_gathers_with_the_same_values():
         assert (got[0][0, :, 0, 4:] == 0).all() and (got[0][0, :, 0, :4] != 0).all()
 
 
+def test_volume_grid_samples_are_left_alone():
+    """From opset 20 GridSample also samples volumes (5-D), which the rewrite does not
+    cover; 4-D nodes there are still rewritten."""
+    from onnx import TensorProto, helper
+
+    from semlaps.models.gather_sampling import replace_grid_samples
+
+    def model(rank: int):
+        node = helper.make_node("GridSample", ["x", "grid"], ["y"], align_corners=1, mode="linear")
+        x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2] + [4] * (rank - 2))
+        grid = helper.make_tensor_value_info("grid", TensorProto.FLOAT, [1] + [3] * (rank - 2) + [rank - 2])
+        y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+        return helper.make_model(
+            helper.make_graph([node], "g", [x, grid], [y]), opset_imports=[helper.make_opsetid("", 20)]
+        )
+
+    assert replace_grid_samples(model(5)) == 0
+    assert replace_grid_samples(model(4)) == 1
+
+
 def test_the_shipped_lpn_samples_its_prior_views_by_gathers():
     import onnx
 

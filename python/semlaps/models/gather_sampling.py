@@ -13,6 +13,8 @@ exports) are rewritten; other GridSample nodes stay as they are.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
@@ -102,12 +104,29 @@ def _gather_sampling(node: onnx.NodeProto) -> list[onnx.NodeProto]:
     return b.nodes
 
 
+def _four_dimensional(model: onnx.ModelProto) -> Callable[[str], bool]:
+    """Whether a value is known to be 4-D. Up to opset 19 GridSample takes only 4-D
+    input; from opset 20 on it also samples volumes, which the rewrite does not cover,
+    so there the rank must come from shape inference."""
+    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+    if opset < 20:
+        return lambda name: True
+    inferred = onnx.shape_inference.infer_shapes(model)
+    ranks = {
+        v.name: len(v.type.tensor_type.shape.dim)
+        for v in (*inferred.graph.input, *inferred.graph.value_info)
+        if v.type.tensor_type.HasField("shape")
+    }
+    return lambda name: ranks.get(name) == 4
+
+
 def replace_grid_samples(model: onnx.ModelProto) -> int:
-    """Rewrites the bilinear, zero-padded, align_corners=1 GridSample nodes of `model`'s
-    main graph in place; returns how many."""
+    """Rewrites the bilinear, zero-padded, align_corners=1 GridSample nodes on 4-D input
+    of `model`'s main graph in place; returns how many."""
     nodes, count = [], 0
+    four_d = _four_dimensional(model)
     for node in model.graph.node:
-        if _rewritable(node):
+        if _rewritable(node) and four_d(node.input[0]):
             nodes.extend(_gather_sampling(node))
             count += 1
         else:
