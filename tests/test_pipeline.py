@@ -176,6 +176,46 @@ def test_render_looks_down_the_vertical_the_run_found(tmp_path):
     assert floor_share(tmp_path, tmp_path / "mesh.png")[0] < 0.02
 
 
+def test_segconvnet_labels_a_room_alike_whichever_world_axis_is_up():
+    """SegConvNet's gravity inputs (each segment's height above the floor and its normal's
+    up component) follow the vertical the run finds: in a room whose world has y up (as
+    the HoloLens poses have it) the floor is at height 0 and faces up, as with z up, and
+    the room is labelled as well."""
+    import dataclasses
+
+    from semlaps.classes import nyu40_to_scannet20
+    from semlaps.evaluation import confusion_matrix, scores
+    from semlaps.pipeline import Mapper, MapperConfig, labels_at
+    from semlaps.segments import GRAVITY
+
+    z_to_y = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float64)
+    seq = SyntheticSequence(seed=1001, frames=60, width=160, height=120, sensor="kinect")
+    gt = seq.scene.gt_mesh()
+    seen = seq.visible_vertices(gt["vertices"], every=5)
+    truth = nyu40_to_scannet20(gt["labels"][seen])
+    results = {}
+    for name, turn in (("z", np.eye(3)), ("y", z_to_y)):
+        mapper = Mapper(MapperConfig(frame_labels=False))
+        move = np.eye(4)
+        move[:3, :3] = turn
+        for i in range(len(seq)):
+            f = seq[i]
+            mapper.step(dataclasses.replace(f, pose=move @ f.pose))
+        assert mapper.vertical_axis == name
+        refined = mapper.refine()
+        points = np.ascontiguousarray(gt["vertices"][seen] @ turn.T, np.float32)
+        fused = mapper.map.transfer_labels(points, radius=0.05)["labels"].astype(np.int64)
+        pred = labels_at(refined.centers, refined.voxel_labels.astype(np.int64), points, 0.05, fallback=fused)
+        gravity = refined.segments.inputs["features"][:, GRAVITY]
+        results[name] = (scores(confusion_matrix(truth, pred)).miou, gravity)
+    (miou_z, gravity_z), (miou_y, gravity_y) = results["z"], results["y"]
+    # The floor is at height 0 and faces up in both worlds.
+    for gravity in (gravity_z, gravity_y):
+        floor = gravity[:, 1] > 0.9
+        assert floor.sum() > 20 and np.median(np.abs(gravity[floor, 0])) < 0.05
+    assert miou_z > 0.6 and abs(miou_y - miou_z) < 0.03, (miou_z, miou_y)
+
+
 def test_view_logs_the_run_to_an_rrd_file(small_run, tmp_path):
     pytest.importorskip("rerun", reason="semlaps view needs the viz extra (rerun-sdk)")
     rrd = tmp_path / "run.rrd"
@@ -289,6 +329,39 @@ def test_key_frames_keep_up_with_the_fast_hololens_walk(hololens):
     assert (keys_still, resets_still) == (15, 13)
     assert keys > 30 and resets <= 2
     assert labelled > labelled_still + 0.08, (labelled, labelled_still)
+
+
+def test_the_hololens_floor_and_walls_come_out_as_floor_and_wall(hololens):
+    """Real data, which no shipped model was trained on (no ground truth: proxies from the
+    map's geometry). The run finds that y is up; most of the floor comes out as floor, and
+    the high vertical surfaces more as wall than as anything else."""
+    from semlaps.classes import CLASS_NAMES
+    from semlaps.datasets import open_dataset
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    ds = open_dataset(hololens)
+    mapper = Mapper(MapperConfig(frame_labels=False))
+    for i in range(len(ds)):
+        mapper.step(ds[i])
+    assert mapper.vertical_axis == "y"
+    mesh = mapper.mesh()
+    v, faces, labels = mesh["vertices"], mesh["faces"], mesh["labels"]
+    normals = np.zeros_like(v)
+    face_normals = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], face_normals)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    height, up = v[:, 1], normals[:, 1]
+    floor = np.percentile(height[up > 0.8], 10)
+    floor_level = (up > 0.8) & (height < floor + 0.15)
+    high_vertical = (np.abs(up) < 0.3) & (height > floor + 1.2)
+    share = {name: np.bincount(labels[mask], minlength=21) / mask.sum()
+             for name, mask in (("floor", floor_level), ("walls", high_vertical))}  # fmt: skip
+    # Measured: 0.55 of the floor is floor, 0.27 of the high vertical surfaces wall (floor 0.12,
+    # bed 0.11 next). A SegConvNet trained with gravity inputs: 0.80 and 0.39 (see the README).
+    assert share["floor"][CLASS_NAMES.index("floor")] > 0.5, share["floor"]
+    wall = share["walls"][CLASS_NAMES.index("wall")]
+    assert wall > 0.22 and wall == share["walls"].max(), share["walls"]
 
 
 def test_one_pixel_depth_gaps_get_labels_too():

@@ -10,6 +10,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="SegConvNet needs the train extra (torch)")
 
 from semlaps.models.segconv import SegConvConfig, SegConvNet, pair_features  # noqa: E402
+from semlaps.segments import FEATURES  # noqa: E402
 
 
 def test_pair_features_match_hand_computed_values():
@@ -83,8 +84,9 @@ def test_native_kernel_inputs_equal_torch(config):
         SegConvConfig(view_invariant=False),
         SegConvConfig(directional_variances=False),
         SegConvConfig(geometric_inputs=False),
+        SegConvConfig(geometric_inputs=False, gravity_inputs=True),
     ],
-    ids=["full", "no-vi", "no-sigma", "no-geometry"],
+    ids=["full", "no-vi", "no-sigma", "no-geometry", "gravity"],
 )
 def test_segconvnet_predicts_each_segment(config):
     centres, normals, cov, nb = _random_segments(40, 16)
@@ -102,7 +104,10 @@ def test_a_few_steps_learn_labels_from_geometry():
     vertical = normals[:, 2].abs() < 0.7
     labels = torch.where(vertical, torch.tensor(1), torch.tensor(2))
     torch.manual_seed(0)
-    features = torch.cat([torch.full((200, 21), 1 / 21), torch.rand(200, 3), centres, normals], dim=1).float()
+    features = torch.cat(
+        [torch.full((200, 21), 1 / 21), torch.rand(200, 3), centres, normals, torch.zeros(200, 2)], dim=1
+    )
+    features = features.float()
     net = SegConvNet()
     opt = torch.optim.Adam(net.parameters(), lr=5e-3)
     args = (features, centres.float(), normals.float(), cov.float(), nb)
@@ -122,7 +127,7 @@ def test_a_few_steps_learn_labels_from_geometry():
 def test_bad_inputs_are_refused():
     centres, normals, cov, nb = _random_segments(10, 4)
     net = SegConvNet()
-    f = torch.rand(10, 30)
+    f = torch.rand(10, FEATURES)
     c, n, s = centres.float(), normals.float(), cov.float()
     with pytest.raises(ValueError, match="neighbour indices"):
         net(f, c, n, s, nb + 10)
@@ -147,7 +152,7 @@ def test_segconvnet_runs_on_the_segments_of_a_real_map():
     seg = _core.qpos_voxels(s["voxels"], s["centers"], s["normals"])
     table = _core.segment_table_voxels(s["voxels"], s["centers"], s["normals"], s["colors"], seg, s["probs"], k=16)
     x = segconv_inputs(table)
-    assert x["features"].shape == (seg.max() + 1, 30)
+    assert x["features"].shape == (seg.max() + 1, FEATURES)
     np.testing.assert_allclose(x["features"][:, :21].sum(axis=1), 1.0, atol=1e-4)
     assert (x["neighbours"][:, 0] == np.arange(len(x["neighbours"]))).all()
     names = ("features", "centres", "normals", "covariances", "neighbours")
@@ -171,7 +176,7 @@ def test_onnx_export_matches_torch_for_any_number_of_segments(tmp_path):
     for n in (20, 300):
         c, nrm, cov, nb = _random_segments(n, 16, seed=n)
         x = {
-            "features": np.random.default_rng(n).random((n, 30), dtype=np.float32),
+            "features": np.random.default_rng(n).random((n, FEATURES), dtype=np.float32),
             "centres": c.float().numpy(),
             "normals": nrm.float().numpy(),
             "covariances": cov.float().numpy(),
@@ -215,7 +220,7 @@ def _inputs(n: int, k: int, seed: int):
 
     c, nrm, cov, nb = _random_segments(n, k, seed=seed)
     return {
-        "features": np.random.default_rng(seed).random((n, 30), dtype=np.float32),
+        "features": np.random.default_rng(seed).random((n, FEATURES), dtype=np.float32),
         "centres": c.float().numpy(),
         "normals": nrm.float().numpy(),
         "covariances": cov.float().numpy(),
@@ -318,3 +323,83 @@ def test_rotation_augmentation_moves_everything_alike_and_keeps_phi():
         for s in (x, y)
     ]
     torch.testing.assert_close(phi[0], phi[1], atol=1e-4, rtol=1e-4)
+
+
+def test_gravity_columns_are_the_height_above_the_floor_and_the_up_normal():
+    import numpy as np
+
+    from semlaps.segments import FloorTracker, floor_height, gravity_columns
+
+    # A room with -y up: ten floor segments at y = 1.5, a table top at 0.75, two walls,
+    # and one stray upward segment below the floor (noise), which must not move it.
+    up = (0.0, -1.0, 0.0)
+    centres = np.array([[x, 1.5, 0.0] for x in range(10)] + [[0, 0.75, 1], [3, 0.5, 2], [3, 1.0, 2], [1, 1.9, 0]])
+    normals = np.array([[0, -1, 0]] * 11 + [[1, 0, 0], [0, 0, -1]] + [[0, -1, 0]], np.float32)
+    counts = np.array([60] * 10 + [50, 60, 60, 1])
+    g = gravity_columns(centres, normals, counts, up)
+    np.testing.assert_allclose(g[:, 0], [0.0] * 10 + [0.75, 1.0, 0.5, -0.4], atol=1e-6)
+    np.testing.assert_allclose(g[:, 1], [1.0] * 11 + [0.0, 0.0, 1.0])
+    assert floor_height(centres @ np.array(up), normals @ np.array(up), counts) == pytest.approx(-1.5)
+    # Nothing faces up: the lowest segment.
+    assert floor_height(np.array([0.3, -0.2]), np.array([0.0, -1.0]), np.array([5, 5])) == pytest.approx(-0.2)
+    # A tracked floor moves only by more than its tolerance.
+    floor = FloorTracker(tolerance=0.05)
+    heights, up_normals = centres @ np.array(up), normals @ np.array(up)
+    assert floor.update(up, heights, up_normals, counts) == pytest.approx(-1.5)
+    assert floor.update(up, heights + 0.03, up_normals, counts) == pytest.approx(-1.5)
+    assert floor.update(up, heights + 0.08, up_normals, counts) == pytest.approx(-1.42)
+    # Within the tolerance of the tracked floor (1.46 m against 1.42 m down): it stays.
+    lowered = gravity_columns(centres - [0.0, 0.04, 0.0], normals, counts, up, floor)
+    np.testing.assert_allclose(lowered[:10, 0], -0.04, atol=1e-6)
+    # Another up direction starts afresh, however near its estimate (1.40 against 1.42).
+    assert floor.update((0.0, 0.0, 1.0), heights + 0.1, up_normals, counts) == pytest.approx(-1.4)
+
+
+def test_each_variant_reads_only_its_own_input_columns():
+    from semlaps.segments import GRAVITY, WORLD
+
+    centres, normals, cov, nb = _random_segments(30, 8)
+    geometry = (centres.float(), normals.float(), cov.float(), nb)
+    f = torch.rand(30, FEATURES)
+    world, gravity = f.clone(), f.clone()
+    world[:, WORLD] += 1.0
+    gravity[:, GRAVITY] += 1.0
+    torch.manual_seed(0)
+    for config, reads_world, reads_gravity in (
+        (SegConvConfig(), True, False),
+        (SegConvConfig(geometric_inputs=False), False, False),
+        (SegConvConfig(geometric_inputs=False, gravity_inputs=True), False, True),
+    ):
+        net = SegConvNet(config).eval()
+        with torch.no_grad():
+            base = net(f, *geometry)
+            assert (not torch.allclose(net(world, *geometry), base)) == reads_world, config
+            assert (not torch.allclose(net(gravity, *geometry), base)) == reads_gravity, config
+    with pytest.raises(ValueError, match="gravity inputs need"):
+        SegConvNet(SegConvConfig(in_features=30, gravity_inputs=True))
+
+
+def test_a_model_of_fewer_columns_takes_their_prefix_and_ignores_the_rest(tmp_path):
+    """Models exported before the gravity columns (30 features, as the first shipped
+    SegConvNet) run on today's wider features, and a change beyond their columns re-runs
+    nothing."""
+    import numpy as np
+
+    from semlaps.models.segconv import export_onnx
+    from semlaps.runtime.segconv import IncrementalSegConv, SegConvRuntime
+
+    torch.manual_seed(0)
+    export_onnx(SegConvNet(SegConvConfig(in_features=30)).eval(), tmp_path / "m.onnx", k=8)
+    rt = SegConvRuntime(tmp_path / "m.onnx")
+    x = _inputs(120, 8, seed=2)
+    x["neighbours"] = _knn(x["centres"], 8)
+    narrow = dict(x, features=np.ascontiguousarray(x["features"][:, :30]))
+    np.testing.assert_allclose(rt(x), rt(narrow), atol=1e-7)
+    inc = IncrementalSegConv(rt)
+    ids = np.arange(120)
+    inc.update(ids, x)
+    x["features"][:, 30:] += 1.0
+    np.testing.assert_allclose(inc.update(ids, x), rt(narrow), atol=1e-6)
+    assert inc.last.recomputed == 0
+    with pytest.raises(ValueError, match="or wider"):
+        rt(dict(x, features=np.ascontiguousarray(x["features"][:, :20])))

@@ -11,6 +11,8 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="training SegConvNet needs the train extra (torch)")
 
+from semlaps.segments import FEATURES  # noqa: E402
+
 SPEC = "synthetic:seed={seed},frames=30,width=160,height=120,sensor=kinect"
 
 
@@ -39,7 +41,7 @@ def test_make_segments_labels_segments_with_their_majority_class(segments):
     assert sizes == sorted(sizes) and sizes[0] < sizes[-1]  # the map grows
     s = load_scene(files[-1])
     n = len(s["labels"])
-    assert s["features"].shape == (n, 30) and s["neighbours"].shape == (n, 16)
+    assert s["features"].shape == (n, FEATURES) and s["neighbours"].shape == (n, 16)
     # Each segment's label is the most frequent true class among its voxels.
     for i in np.random.default_rng(0).choice(n, 20, replace=False):
         votes = np.bincount(s["voxel_truth"][s["voxel_segment"] == i], minlength=21)

@@ -65,6 +65,7 @@ def cmd_train_segconv(args: argparse.Namespace) -> int:
             view_invariant=not args.no_view_invariant,
             directional_variances=not args.no_variances,
             geometric_inputs=not args.no_geometric_inputs,
+            gravity_inputs=args.gravity_inputs,
         ),
         k=args.k,
         epochs=args.epochs,
@@ -150,7 +151,14 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--kernel-weights", type=int, default=8, help="M, the kernel's outputs per neighbour (default 8)")
     p.add_argument("--no-view-invariant", action="store_true", help="ablation: W sees only s_y - s_x")
     p.add_argument("--no-variances", action="store_true", help="ablation: drop the directional variances")
-    p.add_argument("--no-geometric-inputs", action="store_true", help="ablation: class probabilities only")
+    p.add_argument(
+        "--no-geometric-inputs", action="store_true", help="leave out the world-frame colour, centre and normal"
+    )
+    p.add_argument(
+        "--gravity-inputs",
+        action="store_true",
+        help="also give each segment its height above the floor and its normal's up component",
+    )
     p.add_argument("--no-augment", action="store_true", help="no rotation / shift augmentation")
     p.add_argument("--max-steps", type=int, default=None, help="stop this run after N steps (resume later)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")

@@ -36,7 +36,7 @@ from .datasets.base import Dataset, Frame
 from .geometry import camera_motion
 from .mapping import oracle_labeller
 from .meshes import write_mesh
-from .segments import MapSegments, TooFewSegments, map_segments
+from .segments import Z_UP, FloorTracker, MapSegments, TooFewSegments, map_segments
 
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
 #: The LPN's parts, timed with `lpn_profile` (the paper's LPN timing table).
@@ -150,6 +150,7 @@ class Mapper:
         self._refined_revision = -1
         self._segment_classes: np.ndarray | None = None  # uint8 by segment id: SegConvNet's classes
         self._camera_up = np.zeros(3)  # sum of the cameras' up directions (-y in OpenCV axes)
+        self._floor = FloorTracker()  # the floor height of SegConvNet's gravity inputs
 
     def step(self, frame: Frame) -> FrameResult:
         cfg = self.config
@@ -240,7 +241,7 @@ class Mapper:
         if self._refined_revision == self.map.revision:
             return self.refined
         try:
-            seg = map_segments(self.map, self.segments, self.refiner.runtime.k)
+            seg = map_segments(self.map, self.segments, self.refiner.runtime.k, self.up, self._floor)
         except TooFewSegments:
             return None
         probs = self.refiner.update(seg.ids, seg.inputs)
@@ -262,6 +263,16 @@ class Mapper:
                 mesh["vertices"], radius=1.5 * self.config.voxel_size, fallback=mesh["labels"]
             )
         return mesh
+
+    @property
+    def up(self) -> tuple[float, float, float]:
+        """The world's unit up direction: along `vertical_axis`, z before any frame."""
+        axis = self.vertical_axis
+        if axis is None:
+            return Z_UP
+        up = [0.0, 0.0, 0.0]
+        up["xyz".index(axis[-1])] = -1.0 if axis.startswith("-") else 1.0
+        return (up[0], up[1], up[2])
 
     @property
     def vertical_axis(self) -> str | None:

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from ..classes import NUM_CLASSES
+from ..segments import FEATURES, GRAVITY, PROBS, WORLD
 
 PHI_DIM = 10
 _EPS = 1e-9
@@ -102,14 +103,25 @@ def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
 class SegConvConfig:
     """The architecture and the paper's ablation switches."""
 
-    in_features: int = NUM_CLASSES + 9  # mean class probabilities + colour, centre, normal
+    # The width of the features it takes (see `semlaps.segments`): mean class probabilities,
+    # colour, centre and normal in the world frame, then height and up normal. Models from
+    # before the gravity columns take the first 30.
+    in_features: int = FEATURES
     channels: int = 64
     layers: int = 3
     kernel_weights: int = 8  # M: W's outputs (its hidden size is 8 as well)
     num_classes: int = NUM_CLASSES
     view_invariant: bool = True  # feed phi to W (else only s_y - s_x)
     directional_variances: bool = True  # keep sigma_x, sigma_y in phi
-    geometric_inputs: bool = True  # the 9-D geometric input features (else probabilities only)
+    geometric_inputs: bool = True  # the 9-D world-frame geometric input features
+    # The segment's height above the floor and its normal's up component: the gravity
+    # frame, where a floor is low and flat and a wall upright wherever the room stands.
+    gravity_inputs: bool = False
+
+    @property
+    def own_inputs(self) -> int:
+        """The width of a segment's own inputs: its probabilities and the features chosen."""
+        return NUM_CLASSES + 9 * self.geometric_inputs + 2 * self.gravity_inputs
 
     @property
     def kernel_inputs(self) -> int:
@@ -152,7 +164,9 @@ class SegConvNet(nn.Module):
     def __init__(self, config: SegConvConfig | None = None):
         super().__init__()
         self.config = cfg = config or SegConvConfig()
-        cin = cfg.in_features if cfg.geometric_inputs else cfg.num_classes
+        if cfg.gravity_inputs and cfg.in_features < FEATURES:
+            raise ValueError(f"gravity inputs need {FEATURES} input features, not {cfg.in_features}")
+        cin = cfg.own_inputs
         layers, c = [], cin
         for _ in range(cfg.layers):
             # Values and outputs share the width: the runtime caches the values (S, channels).
@@ -178,8 +192,8 @@ class SegConvNet(nn.Module):
         return torch.cat([rel, phi], dim=-1)
 
     def forward(self, features, centres, normals, covariances, neighbours) -> torch.Tensor:
-        """Logits (S, classes). `features` (S, in_features): probabilities first, then the
-        9 geometric values (dropped when the config says so)."""
+        """Logits (S, classes). `features` (S, in_features): the columns of
+        `semlaps.segments.segconv_inputs`, of which the config picks the inputs."""
         self.check(features, covariances, neighbours)
         x = own = self._inputs(features)
         kernel_in = self.kernel_inputs(centres, normals, covariances, neighbours)
@@ -222,7 +236,13 @@ class SegConvNet(nn.Module):
         return self.classifier(torch.cat([h, own], dim=1)) + self.prior_gate * prior
 
     def _inputs(self, features: torch.Tensor) -> torch.Tensor:
-        return features if self.config.geometric_inputs else features[:, : self.config.num_classes]
+        cfg = self.config
+        parts = [features[:, PROBS]]
+        if cfg.geometric_inputs:
+            parts.append(features[:, WORLD])
+        if cfg.gravity_inputs:
+            parts.append(features[:, GRAVITY])
+        return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
     def check(self, features, covariances, neighbours) -> None:
         if features.shape[1] != self.config.in_features:

@@ -46,8 +46,8 @@ class SegConvRuntime:
         s = len(f)
         if s == 0:
             raise ValueError("no segments (an empty map?)")
-        if f.shape != (s, self.in_features):
-            raise ValueError(f"expected features of shape (S, {self.in_features}), got {f.shape}")
+        if f.ndim != 2 or f.shape[1] < self.in_features:
+            raise ValueError(f"expected features of shape (S, {self.in_features}) or wider, got {f.shape}")
         if nb.shape != (s, self.k):
             raise ValueError(f"this model takes K = {self.k} neighbours per segment, got shape {nb.shape}")
         if nb.min() < 0 or nb.max() >= s:
@@ -62,6 +62,8 @@ class SegConvRuntime:
         self.check(inputs)
         x = {name: np.ascontiguousarray(inputs[name], np.int64 if name == "neighbours" else np.float32)
              for name in GEOMETRY_NAMES}  # fmt: skip
+        # The model takes the first in_features columns (older models fewer than there are).
+        x["features"] = np.ascontiguousarray(x["features"][:, : self.in_features])
         # The weight-net's inputs, natively: as tensor operations they were most of the graph's time.
         kernel_in = _core.segconv_kernel_inputs(
             x["centres"], x["normals"], x["covariances"], x["neighbours"], np.ascontiguousarray(rows[-1], np.int64),
@@ -124,6 +126,8 @@ class IncrementalSegConv:
         # The inputs as the network takes them, copied: they are the next update's "before".
         now = {name: np.array(inputs[name], np.int64 if name == "neighbours" else np.float32, order="C")
                for name in GEOMETRY_NAMES}  # fmt: skip
+        # Only the columns the model takes: a change elsewhere re-runs nothing.
+        now["features"] = np.ascontiguousarray(now["features"][:, : rt.in_features])
         now["ids"] = np.array(ids, order="C")
         # Each segment's row in the last run (-1: new) and the rows each layer re-runs,
         # natively: as numpy passes it was a millisecond per key-frame. Repeated ids raise.

@@ -3,8 +3,10 @@
 Several scenes form a batch (their segments concatenated, neighbour indices offset per
 scene). Each scene is augmented with a random rotation about the vertical axis and a
 random shift, applied alike to centres, normals, covariances and the xyz and normal
-input features. Validation scores every surface voxel by its segment's prediction.
-Run in one process or under `torchrun` (DDP), as for the LPN.
+input features (the gravity features, height above the floor and up normal, stay as they
+are: the turn is about the vertical and the shift horizontal). Validation scores every
+surface voxel by its segment's prediction. Run in one process or under `torchrun` (DDP),
+as for the LPN.
 """
 
 from __future__ import annotations
@@ -27,17 +29,20 @@ from tqdm import tqdm
 from ..classes import NUM_CLASSES
 from ..evaluation import confusion_matrix, scores
 from ..models.segconv import SegConvConfig, SegConvNet
+from ..segments import FEATURES, WORLD, gravity_columns
 from . import common
 from .common import CheckpointError, device_for, distributed, enet_weights, weighted_ce
 from .segments import load_scene
 
 CHECKPOINT_FORMAT = "semlaps-segconv-checkpoint"
 GEOMETRY = ("features", "centres", "normals", "covariances", "neighbours")
-XYZ, NORMAL = slice(NUM_CLASSES + 3, NUM_CLASSES + 6), slice(NUM_CLASSES + 6, NUM_CLASSES + 9)
+XYZ, NORMAL = slice(WORLD.start + 3, WORLD.start + 6), slice(WORLD.start + 6, WORLD.stop)
 
 
-def load_scenes(folders: Sequence[Path], k: int) -> list[dict[str, np.ndarray]]:
-    """Every scene file in `folders`, with neighbour lists cut to the `k` nearest."""
+def load_scenes(folders: Sequence[Path], k: int, width: int = FEATURES) -> list[dict[str, np.ndarray]]:
+    """Every scene file in `folders`, with neighbour lists cut to the `k` nearest and the
+    first `width` feature columns. Files from before the gravity columns get them, for
+    z up (as in ScanNet and the synthetic scenes)."""
     scenes = []
     for folder in folders:
         files = sorted(Path(folder).glob("*.npz"))
@@ -48,6 +53,10 @@ def load_scenes(folders: Sequence[Path], k: int) -> list[dict[str, np.ndarray]]:
             if s["neighbours"].shape[1] < k:
                 raise ValueError(f"{f}: holds {s['neighbours'].shape[1]} neighbours per segment, fewer than K = {k}")
             s["neighbours"] = np.ascontiguousarray(s["neighbours"][:, :k])
+            if s["features"].shape[1] == WORLD.stop:
+                gravity = gravity_columns(s["centres"], s["normals"], s["counts"])
+                s["features"] = np.concatenate([s["features"], gravity], axis=1)
+            s["features"] = np.ascontiguousarray(s["features"][:, :width], np.float32)
             s["name"] = np.array(f.stem)
             scenes.append(s)
     return scenes
@@ -151,8 +160,9 @@ def train_segconv(
     out = Path(options.out)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    scenes = load_scenes(train_folders, options.k)
-    val = load_scenes(val_folders, options.k) if val_folders else []
+    width = options.model.in_features
+    scenes = load_scenes(train_folders, options.k, width)
+    val = load_scenes(val_folders, options.k, width) if val_folders else []
     counts = np.bincount(np.concatenate([s["labels"] for s in scenes]), minlength=NUM_CLASSES)
     weight = torch.from_numpy(enet_weights(counts)).to(device)
     data = SceneSet(scenes, options.augment, options.seed)

@@ -85,7 +85,7 @@ def scene_segments(
         mapper.step(dataset[i])
         if i + 1 not in at or mapper.segments.segment_count < k:
             continue
-        seg = map_segments(mapper.map, mapper.segments, k)
+        seg = map_segments(mapper.map, mapper.segments, k, mapper.up)
         nearest, _ = _core.nearest_points(vertices, seg.centers, radius)
         truth = np.where(nearest >= 0, truth_classes[np.maximum(nearest, 0)], 0).astype(np.int64)
         # Each voxel's own fused class (a radius under half a voxel reaches only itself).
