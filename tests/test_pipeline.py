@@ -338,6 +338,7 @@ def test_the_hololens_floor_and_walls_come_out_as_floor_and_wall(hololens):
     from semlaps.classes import CLASS_NAMES
     from semlaps.datasets import open_dataset
     from semlaps.pipeline import Mapper, MapperConfig
+    from semlaps.render import vertex_normals
 
     ds = open_dataset(hololens)
     mapper = Mapper(MapperConfig(frame_labels=False))
@@ -346,11 +347,7 @@ def test_the_hololens_floor_and_walls_come_out_as_floor_and_wall(hololens):
     assert mapper.vertical_axis == "y"
     mesh = mapper.mesh()
     v, faces, labels = mesh["vertices"], mesh["faces"], mesh["labels"]
-    normals = np.zeros_like(v)
-    face_normals = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+    normals = vertex_normals(v, faces)
     height, up = v[:, 1], normals[:, 1]
     floor = np.percentile(height[up > 0.8], 10)
     floor_level = (up > 0.8) & (height < floor + 0.15)

@@ -6,6 +6,17 @@ from __future__ import annotations
 import numpy as np
 
 
+def axis_vector(axis: str) -> tuple[float, float, float]:
+    """The unit vector of a world axis named 'x', 'y', 'z' (or '+z'), or one of them with
+    a minus sign, e.g. '-y'."""
+    sign, name = (-1.0, axis[1:]) if axis.startswith("-") else (1.0, axis.lstrip("+"))
+    if name not in ("x", "y", "z"):
+        raise ValueError(f"an axis must be one of x, y, z, -x, -y, -z; got {axis!r}")
+    v = [0.0, 0.0, 0.0]
+    v["xyz".index(name)] = sign
+    return (v[0], v[1], v[2])
+
+
 def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
     """Returns `pose` as a 4x4 float64 camera-to-world matrix, or raises ValueError
     naming `where` if it is not finite, not 4x4, or not rigid."""

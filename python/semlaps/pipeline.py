@@ -33,7 +33,7 @@ import yaml
 
 from . import _core
 from .datasets.base import Dataset, Frame
-from .geometry import camera_motion
+from .geometry import axis_vector, camera_motion
 from .mapping import oracle_labeller
 from .meshes import write_mesh
 from .segments import Z_UP, FloorTracker, MapSegments, TooFewSegments, map_segments
@@ -268,11 +268,7 @@ class Mapper:
     def up(self) -> tuple[float, float, float]:
         """The world's unit up direction: along `vertical_axis`, z before any frame."""
         axis = self.vertical_axis
-        if axis is None:
-            return Z_UP
-        up = [0.0, 0.0, 0.0]
-        up["xyz".index(axis[-1])] = -1.0 if axis.startswith("-") else 1.0
-        return (up[0], up[1], up[2])
+        return Z_UP if axis is None else axis_vector(axis)
 
     @property
     def vertical_axis(self) -> str | None:

@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from .classes import CLASS_NAMES, colorize
+from .geometry import axis_vector
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -28,19 +29,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
-AXES = {"x": 0, "y": 1, "z": 2}
-
-
 def to_z_up(vertices: np.ndarray, up: str) -> np.ndarray:
     """The points in a right-handed frame whose z is the world's `up` axis
     ('x', 'y', 'z', or one of them with a minus sign)."""
-    sign, name = (-1.0, up[1:]) if up.startswith("-") else (1.0, up.lstrip("+"))
-    if name not in AXES:
-        raise ValueError(f"up must be one of x, y, z, -x, -y, -z; got {up!r}")
-    z = np.zeros(3)
-    z[AXES[name]] = sign
-    x = np.zeros(3)
-    x[(AXES[name] + 1) % 3] = 1.0
+    z = np.array(axis_vector(up))
+    x = np.roll(np.abs(z), 1)  # the next axis after up's
     frame = np.stack([x, np.cross(z, x), z])  # rows: the new x, y, z in world coordinates
     return np.asarray(vertices, np.float64) @ frame.T
 

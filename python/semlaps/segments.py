@@ -79,8 +79,8 @@ def segconv_inputs(
     table: dict[str, Any], up: tuple[float, float, float] = Z_UP, floor: FloorTracker | None = None
 ) -> dict[str, np.ndarray]:
     """features (S, FEATURES): mean class probabilities (21), mean colour in 0..1 (3),
-    centroid (3), normal (3), and the two `gravity_columns`; and the geometry every layer uses: centres, normals,
-    covariances, neighbours (S, K) int64 with each segment first. A table without
+    centroid (3), normal (3), and the two `gravity_columns`; and the geometry every layer
+    uses: centres, normals, covariances, neighbours (S, K) int64 with each segment first. A table without
     probabilities (no fused labels yet) gets the uniform distribution."""
     centres = np.asarray(table["centroids"], np.float32)
     s = len(centres)
