@@ -356,25 +356,27 @@ def test_gravity_columns_are_the_height_above_the_floor_and_the_up_normal():
 
 
 def test_each_variant_reads_only_its_own_input_columns():
-    from semlaps.segments import GRAVITY, WORLD
+    from semlaps.segments import HEIGHT, UP_NORMAL, WORLD
 
     centres, normals, cov, nb = _random_segments(30, 8)
     geometry = (centres.float(), normals.float(), cov.float(), nb)
     f = torch.rand(30, FEATURES)
-    world, gravity = f.clone(), f.clone()
+    world, height, up = f.clone(), f.clone(), f.clone()
     world[:, WORLD] += 1.0
-    gravity[:, GRAVITY] += 1.0
+    height[:, HEIGHT] += 1.0
+    up[:, UP_NORMAL] += 1.0
     torch.manual_seed(0)
-    for config, reads_world, reads_gravity in (
-        (SegConvConfig(), True, False),
-        (SegConvConfig(geometric_inputs=False), False, False),
-        (SegConvConfig(geometric_inputs=False, gravity_inputs=True), False, True),
+    for config, reads in (
+        (SegConvConfig(), (True, False, False)),
+        (SegConvConfig(geometric_inputs=False), (False, False, False)),
+        (SegConvConfig(geometric_inputs=False, gravity_inputs=True), (False, True, True)),
+        (SegConvConfig(geometric_inputs=False, gravity_inputs=True, height_input=False), (False, False, True)),
     ):
         net = SegConvNet(config).eval()
         with torch.no_grad():
             base = net(f, *geometry)
-            assert (not torch.allclose(net(world, *geometry), base)) == reads_world, config
-            assert (not torch.allclose(net(gravity, *geometry), base)) == reads_gravity, config
+            read = tuple(not torch.allclose(net(x, *geometry), base) for x in (world, height, up))
+        assert read == reads, config
     with pytest.raises(ValueError, match="gravity inputs need"):
         SegConvNet(SegConvConfig(in_features=30, gravity_inputs=True))
 
@@ -403,3 +405,61 @@ def test_a_model_of_fewer_columns_takes_their_prefix_and_ignores_the_rest(tmp_pa
     assert inc.last.recomputed == 0
     with pytest.raises(ValueError, match="or wider"):
         rt(dict(x, features=np.ascontiguousarray(x["features"][:, :20])))
+
+
+def test_incremental_runs_ignore_changes_in_columns_the_model_does_not_read(tmp_path):
+    """A segment whose colour alone changed is not re-run by a model of probabilities
+    (as the shipped one), nor by a gravity model; a change in what it reads is."""
+    import numpy as np
+
+    from semlaps.models.segconv import export_onnx
+    from semlaps.runtime.segconv import IncrementalSegConv, SegConvRuntime
+    from semlaps.segments import GRAVITY, HEIGHT, PROBS, UP_NORMAL, WORLD
+
+    torch.manual_seed(0)
+    x = _inputs(120, 8, seed=3)
+    x["neighbours"] = _knn(x["centres"], 8)
+    ids = np.arange(120)
+    for name, config, unread, read in (
+        ("probs", SegConvConfig(in_features=30, geometric_inputs=False), WORLD, PROBS),
+        ("gravity", SegConvConfig(geometric_inputs=False, gravity_inputs=True), WORLD, GRAVITY),
+        ("up", SegConvConfig(geometric_inputs=False, gravity_inputs=True, height_input=False), HEIGHT, UP_NORMAL),
+        ("world", SegConvConfig(), GRAVITY, WORLD),
+    ):
+        export_onnx(SegConvNet(config).eval(), tmp_path / f"{name}.onnx", k=8)
+        rt = SegConvRuntime(tmp_path / f"{name}.onnx")
+        inc = IncrementalSegConv(rt)
+        inc.update(ids, x)
+        y = {k: v.copy() for k, v in x.items()}
+        y["features"][:5, unread] += 0.5
+        np.testing.assert_allclose(inc.update(ids, y), rt(x), atol=1e-6)
+        assert inc.last.recomputed == 0, name
+        y["features"][:5, read] += 0.5
+        np.testing.assert_allclose(inc.update(ids, y), rt(y), atol=1e-6)
+        assert inc.last.changed == 5 and inc.last.recomputed > 5, name
+
+
+def test_a_correction_bound_keeps_labels_fused_with_confidence():
+    """With a bound B the network moves each class logit by at most B: a segment whose
+    fused log-odds exceed 2B keeps its label however hard the network pulls, a less
+    certain one follows the network; without a bound both follow it."""
+    from semlaps.classes import NUM_CLASSES
+
+    centres, normals, cov, nb = _random_segments(2, 2)
+    f = torch.zeros(2, FEATURES)
+    # Segment 0: 0.999 class 1 (log-odds 6.9 over class 2); segment 1: 0.7 / 0.3 (0.85).
+    f[0, 1], f[0, 2] = 0.999, 0.001
+    f[1, 1], f[1, 2] = 0.7, 0.3
+    for bound, expected in ((2.5, [1, 2]), (None, [2, 2])):
+        net = SegConvNet(SegConvConfig(geometric_inputs=False, correction_bound=bound)).eval()
+        with torch.no_grad():
+            net.classifier.weight.zero_()
+            net.classifier.bias.fill_(-100.0)
+            net.classifier.bias[2] = 100.0  # the network calls everything class 2
+            logits = net(f, centres.float(), normals.float(), cov.float(), nb)
+        assert logits.argmax(1).tolist() == expected, bound
+        if bound is not None:
+            prior = f[:, :NUM_CLASSES].clamp(min=1e-3).log()
+            assert (logits - prior).abs().max() <= bound + 1e-5
+    with pytest.raises(ValueError, match="positive"):
+        SegConvNet(SegConvConfig(correction_bound=0.0))

@@ -83,6 +83,8 @@ def test_train_segconv_lowers_the_loss_and_exports_a_model_the_runtime_loads(seg
     for option in ("--channels", "--kernel-weights"):
         r = _cli("train-segconv", "--train", str(segments), "--out", str(tmp_path / "bad"), option, "0")
         assert r.returncode != 0 and option in r.stderr.splitlines()[-1]
+    r = _cli("train-segconv", "--train", str(segments), "--out", str(tmp_path / "bad"), "--correction-bound", "0")
+    assert r.returncode == 1 and "--correction-bound must be positive" in r.stderr.splitlines()[-1]
 
 
 def test_a_run_with_segconv_writes_refined_labels_and_eval_scores_them(tmp_path):

@@ -57,6 +57,8 @@ def cmd_train_segconv(args: argparse.Namespace) -> int:
     for name in ("channels", "kernel_weights"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.correction_bound is not None and not args.correction_bound > 0:
+        raise CliError(f"--correction-bound must be positive, got {args.correction_bound}")
     options = SegConvTrainOptions(
         out=Path(args.out),
         model=SegConvConfig(
@@ -66,6 +68,8 @@ def cmd_train_segconv(args: argparse.Namespace) -> int:
             directional_variances=not args.no_variances,
             geometric_inputs=not args.no_geometric_inputs,
             gravity_inputs=args.gravity_inputs,
+            height_input=not args.no_height_input,
+            correction_bound=args.correction_bound,
         ),
         k=args.k,
         epochs=args.epochs,
@@ -158,6 +162,17 @@ def add_parsers(sub: Any) -> None:
         "--gravity-inputs",
         action="store_true",
         help="also give each segment its height above the floor and its normal's up component",
+    )
+    p.add_argument(
+        "--no-height-input",
+        action="store_true",
+        help="of the gravity inputs, only the up normal (not the height above the floor)",
+    )
+    p.add_argument(
+        "--correction-bound",
+        type=float,
+        default=None,
+        help="at most how far (logits per class) the network may move fusion's answer (default: no bound)",
     )
     p.add_argument("--no-augment", action="store_true", help="no rotation / shift augmentation")
     p.add_argument("--max-steps", type=int, default=None, help="stop this run after N steps (resume later)")

@@ -18,6 +18,7 @@ from .classes import NUM_CLASSES
 PROBS = slice(0, NUM_CLASSES)
 WORLD = slice(NUM_CLASSES, NUM_CLASSES + 9)
 GRAVITY = slice(NUM_CLASSES + 9, NUM_CLASSES + 11)
+HEIGHT, UP_NORMAL = slice(GRAVITY.start, GRAVITY.start + 1), slice(GRAVITY.start + 1, GRAVITY.stop)
 FEATURES = NUM_CLASSES + 11
 Z_UP = (0.0, 0.0, 1.0)
 

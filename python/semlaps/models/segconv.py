@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ..classes import NUM_CLASSES
-from ..segments import FEATURES, GRAVITY, PROBS, WORLD
+from ..segments import FEATURES, GRAVITY, PROBS, UP_NORMAL, WORLD
 
 PHI_DIM = 10
 _EPS = 1e-9
@@ -117,11 +117,18 @@ class SegConvConfig:
     # The segment's height above the floor and its normal's up component: the gravity
     # frame, where a floor is low and flat and a wall upright wherever the room stands.
     gravity_inputs: bool = False
+    # Of the gravity inputs, the height as well (else only the up normal: upright or flat,
+    # but not how high).
+    height_input: bool = True
+    # At most how far (in logits, per class) the network may move fusion's answer: None
+    # for no bound (the prior then enters scaled by a learnt gate). With a bound the prior
+    # enters at weight 1, so a label fused with confidence (log-odds over 2 x bound) stays.
+    correction_bound: float | None = None
 
     @property
     def own_inputs(self) -> int:
         """The width of a segment's own inputs: its probabilities and the features chosen."""
-        return NUM_CLASSES + 9 * self.geometric_inputs + 2 * self.gravity_inputs
+        return NUM_CLASSES + 9 * self.geometric_inputs + (1 + self.height_input) * self.gravity_inputs
 
     @property
     def kernel_inputs(self) -> int:
@@ -174,10 +181,12 @@ class SegConvNet(nn.Module):
             c = cfg.channels
         self.layers = nn.ModuleList(layers)
         # The classifier also sees the segment's own inputs, and fusion's log-probabilities
-        # (scaled by a learnt gate) are added to its logits: the network starts from
-        # fusion's answer and learns what to correct.
+        # (scaled by a learnt gate; at weight 1 under a correction bound) are added to its
+        # logits: the network starts from fusion's answer and learns what to correct.
         self.classifier = nn.Linear(c + cin, cfg.num_classes)
-        self.prior_gate = nn.Parameter(torch.ones(()))
+        if cfg.correction_bound is not None and not cfg.correction_bound > 0:
+            raise ValueError(f"the correction bound must be positive, got {cfg.correction_bound}")
+        self.prior_gate = nn.Parameter(torch.ones(()), requires_grad=cfg.correction_bound is None)
 
     def kernel_inputs(self, centres, normals, covariances, neighbours, rows=None) -> torch.Tensor:
         """W's inputs (R, K, ·) for the segments `rows` (all by default), whose neighbour
@@ -233,7 +242,11 @@ class SegConvNet(nn.Module):
 
     def _logits(self, h: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
         prior = own[:, : self.config.num_classes].clamp(min=1e-3).log()
-        return self.classifier(torch.cat([h, own], dim=1)) + self.prior_gate * prior
+        correction = self.classifier(torch.cat([h, own], dim=1))
+        bound = self.config.correction_bound
+        if bound is not None:
+            correction = bound * torch.tanh(correction / bound)
+        return correction + self.prior_gate * prior
 
     def _inputs(self, features: torch.Tensor) -> torch.Tensor:
         cfg = self.config
@@ -241,7 +254,7 @@ class SegConvNet(nn.Module):
         if cfg.geometric_inputs:
             parts.append(features[:, WORLD])
         if cfg.gravity_inputs:
-            parts.append(features[:, GRAVITY])
+            parts.append(features[:, GRAVITY if cfg.height_input else UP_NORMAL])
         return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
     def check(self, features, covariances, neighbours) -> None:

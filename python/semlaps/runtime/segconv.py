@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import _core
+from ..segments import HEIGHT, UP_NORMAL, WORLD
 from .lpn import ModelError, open_session
 
 ONNX_FORMAT = "semlaps-segconv-onnx/2"
@@ -40,6 +41,18 @@ class SegConvRuntime:
         self.channels = int(meta["channels"])
         self.in_features = int(meta["config"]["in_features"])
         self.config = meta["config"]
+        # The columns within in_features that the network does not read. Exports from
+        # before the gravity inputs lack that key: they read no gravity columns.
+        gravity = self.config.get("gravity_inputs", False)
+        groups = (
+            (WORLD, self.config.get("geometric_inputs", True)),
+            (HEIGHT, gravity and self.config.get("height_input", True)),
+            (UP_NORMAL, gravity),
+        )
+        self.unread = np.array(
+            [c for group, read in groups if not read for c in range(group.start, min(group.stop, self.in_features))],
+            np.int64,
+        )
 
     def check(self, inputs: dict[str, np.ndarray]) -> None:
         f, nb = inputs["features"], inputs["neighbours"]
@@ -126,8 +139,10 @@ class IncrementalSegConv:
         # The inputs as the network takes them, copied: they are the next update's "before".
         now = {name: np.array(inputs[name], np.int64 if name == "neighbours" else np.float32, order="C")
                for name in GEOMETRY_NAMES}  # fmt: skip
-        # Only the columns the model takes: a change elsewhere re-runs nothing.
+        # Only the columns the model reads: a change elsewhere (say, a segment's colour for a
+        # model of probabilities) re-runs nothing.
         now["features"] = np.ascontiguousarray(now["features"][:, : rt.in_features])
+        now["features"][:, rt.unread] = 0.0
         now["ids"] = np.array(ids, order="C")
         # Each segment's row in the last run (-1: new) and the rows each layer re-runs,
         # natively: as numpy passes it was a millisecond per key-frame. Repeated ids raise.
