@@ -145,6 +145,27 @@ def test_a_checkpoint_of_another_variant_is_refused(trained):
         load_checkpoint(bad)
 
 
+def test_checkpoints_and_exports_carry_the_tone_range_of_the_training_rooms(trained, tmp_path):
+    """train-lpn records its training rooms' brightness and contrast (`semlaps.tone`),
+    export-lpn writes them into the ONNX metadata, and the runtime matches to them. A
+    broken range is refused by name; an export without one (as before the range) runs
+    without matching."""
+    from semlaps.cli import main
+    from semlaps.tone import ToneRange, tone_range
+
+    ckpt = load_checkpoint(trained / "last.pt")
+    assert ckpt["tone_range"] == tone_range([_tiny(1), _tiny(2)]).to_dict()
+    out = tmp_path / "lpn.onnx"
+    assert main(["export-lpn", str(trained / "last.pt"), "--out", str(out), "--size", "96x128", "--slots", "2"]) == 0
+    assert LPNRuntime(out).tone.target == ToneRange.from_dict(ckpt["tone_range"])
+    model = load_model(trained / "last.pt")
+    bad = export_onnx(model, tmp_path / "bad.onnx", SIZE, slots=2,
+                      extra={"tone_range": {"brightness": [200, 100], "contrast": [10, 20]}})  # fmt: skip
+    with pytest.raises(ModelError, match="brightness"):
+        LPNRuntime(bad)
+    assert LPNRuntime(export_onnx(model, tmp_path / "older.onnx", SIZE, slots=2)).tone is None
+
+
 def test_ddp_with_two_gloo_processes(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -525,7 +546,9 @@ def test_the_shipped_model_sees_the_real_floor_as_floor(hololens):
     """On the real HoloLens office the points at floor level (the most common height
     below the median; the vertical is the world axis nearest the cameras' up) are
     labelled floor far more often than before the runtime filled the depth's one-pixel
-    gaps (measured 0.32 against 0.09)."""
+    gaps (measured 0.32 against 0.09), and more often again with the sequence's
+    brightness and contrast matched to the training rooms' (0.58: its frames are far
+    darker and harsher than any of them)."""
     from semlaps.classes import CLASS_NAMES
     from semlaps.datasets import open_dataset
 
@@ -544,10 +567,14 @@ def test_the_shipped_model_sees_the_real_floor_as_floor(hololens):
     valid = np.concatenate([hh[f.depth > 0] for hh, f in zip(heights, frames, strict=True)])
     counts, edges = np.histogram(valid, bins=np.arange(np.percentile(valid, 1) - 0.2, np.median(valid), 0.02))
     floor = edges[np.argmax(counts)] + 0.01
-    rt = LPNRuntime(views=1)
-    hits = np.zeros(len(CLASS_NAMES))
-    for f, hh in zip(frames, heights, strict=True):
-        at_floor = (f.depth > 0) & (np.abs(hh - floor) < 0.08)
-        hits += np.bincount(rt(f).labels[at_floor], minlength=len(CLASS_NAMES))
-    share = hits / hits.sum()
-    assert share[CLASS_NAMES.index("floor")] > 0.25, dict(zip(CLASS_NAMES, share.round(3), strict=True))
+
+    def floor_share(tone_match: bool) -> float:
+        rt = LPNRuntime(views=1, tone_match=tone_match)
+        hits = np.zeros(len(CLASS_NAMES))
+        for f, hh in zip(frames, heights, strict=True):
+            at_floor = (f.depth > 0) & (np.abs(hh - floor) < 0.08)
+            hits += np.bincount(rt(f).labels[at_floor], minlength=len(CLASS_NAMES))
+        return float(hits[CLASS_NAMES.index("floor")] / hits.sum())
+
+    as_taken, matched = floor_share(False), floor_share(True)
+    assert as_taken > 0.25 and matched > 0.5 and matched > as_taken + 0.15, (as_taken, matched)

@@ -354,12 +354,12 @@ def test_the_hololens_floor_and_walls_come_out_as_floor_and_wall(hololens):
     high_vertical = (np.abs(up) < 0.3) & (height > floor + 1.2)
     share = {name: np.bincount(labels[mask], minlength=21) / mask.sum()
              for name, mask in (("floor", floor_level), ("walls", high_vertical))}  # fmt: skip
-    # Measured with the shipped SegConvNet (up normal input): 0.66 of the floor is floor, 0.34 of
-    # the high vertical surfaces wall (cabinet 0.19, curtain 0.17 next). The model shipped before
-    # it, of probabilities only: 0.55 and 0.27 (see the README).
-    assert share["floor"][CLASS_NAMES.index("floor")] > 0.6, share["floor"]
+    # Measured with the shipped models: 0.85 of the floor is floor, 0.41 of the high vertical
+    # surfaces wall (cabinet 0.24, curtain 0.12 next). Without the LPN's tone matching 0.66 and
+    # 0.34; with the SegConvNet shipped before the up-normal one as well, 0.55 and 0.27 (README).
+    assert share["floor"][CLASS_NAMES.index("floor")] > 0.78, share["floor"]
     wall = share["walls"][CLASS_NAMES.index("wall")]
-    assert wall > 0.3 and wall == share["walls"].max(), share["walls"]
+    assert wall > 0.37 and wall == share["walls"].max(), share["walls"]
 
 
 def test_one_pixel_depth_gaps_get_labels_too():

@@ -89,13 +89,14 @@ def cmd_train_lpn(args: argparse.Namespace) -> int:
 def cmd_export_lpn(args: argparse.Namespace) -> int:
     need_torch("export-lpn")
     from .models.export import export_onnx
-    from .train.lpn import CheckpointError, load_model, with_warp
+    from .train.lpn import CheckpointError, export_metadata, load_checkpoint, model_of, with_warp
 
     try:
-        model = load_model(Path(args.checkpoint))
+        ckpt = load_checkpoint(Path(args.checkpoint))
+        model = model_of(ckpt)
         if args.warp and args.warp != model.config.warp:
             model = with_warp(model, args.warp)
-        path = export_onnx(model, Path(args.out), args.size, args.slots)
+        path = export_onnx(model, Path(args.out), args.size, args.slots, export_metadata(ckpt))
     except (CheckpointError, ValueError) as e:
         raise CliError(str(e)) from e
     print(f"wrote {path} ({model.config.name}, {args.size[1]}x{args.size[0]}, {path.stat().st_size / 1e6:.1f} MB)")

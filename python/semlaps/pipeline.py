@@ -58,6 +58,7 @@ class MapperConfig:
     lpn_views: int = 3
     lpn_key_every: int = 20  # frames between the LPN's cached prior views
     lpn_profile: bool = False  # also time the LPN's encoder, re-projection and decoder (onnxruntime's profiler)
+    lpn_tone_match: bool = True  # bring the colour's brightness and contrast into the LPN's training range
     device: str = "cpu"
     threads: int | None = None
     oracle_labels: bool = False  # fuse the dataset's own labels instead of the LPN's
@@ -133,6 +134,7 @@ class Mapper:
                 device=cfg.device,
                 threads=cfg.threads,
                 profile=cfg.lpn_profile,
+                tone_match=cfg.lpn_tone_match,
             )
         self.refiner = None
         if cfg.segconv and cfg.qpos:

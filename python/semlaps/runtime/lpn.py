@@ -27,6 +27,7 @@ from PIL import Image
 from .. import _core
 from ..datasets.base import Frame
 from ..geometry import camera_motion, check_intrinsics, check_pose, scale_intrinsics
+from ..tone import ToneMatch, ToneRange
 
 ONNX_FORMAT = "semlaps-lpn-onnx"
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "lpn-small-rgbd-240x320.onnx"
@@ -141,6 +142,11 @@ def read_metadata(session: ort.InferenceSession, path: Path) -> dict[str, Any]:
         raise ModelError(f"{path}: unknown model format {meta.get('format')!r}")
     if meta.get("scores", "probabilities") not in ("probabilities", "logits"):
         raise ModelError(f"{path}: unknown class scores {meta['scores']!r} (expected probabilities or logits)")
+    if "tone_range" in meta:
+        try:
+            ToneRange.from_dict(meta["tone_range"])
+        except ValueError as e:
+            raise ModelError(f"{path}: {e}") from e
     return meta
 
 
@@ -151,6 +157,8 @@ class LPNRuntime:
     default 3 (LPN-M3, the paper's default), at most the model's slots + 1. A
     single-view model always uses 1. profile: record how long each part of every step
     takes (onnxruntime's profiler, which keeps every node's record until `part_times`).
+    tone_match: bring the sequence's brightness and contrast into the range of the
+    model's training images (`semlaps.tone`), for models whose export records it.
     """
 
     def __init__(
@@ -164,6 +172,7 @@ class LPNRuntime:
         device: str = "cpu",
         threads: int | None = None,
         profile: bool = False,
+        tone_match: bool = True,
     ):
         self.path = Path(model) if model is not None else DEFAULT_MODEL
         self._profile_dir = tempfile.mkdtemp(prefix="semlaps-lpn-profile-") if profile else None
@@ -185,6 +194,9 @@ class LPNRuntime:
             raise ValueError(f"key_every and max_gap must be positive, got {key_every}, {max_gap}")
         self.views, self.key_every, self.max_gap = views, key_every, max_gap
         self.max_jump_m, self.max_jump_deg = max_jump_m, max_jump_deg
+        self.tone: ToneMatch | None = None
+        if tone_match and "tone_range" in self.meta:
+            self.tone = ToneMatch(ToneRange.from_dict(self.meta["tone_range"]))
         self.inputs = {i.name for i in self.session.get_inputs()}
         self.buffer: deque[_KeyFrame] = deque(maxlen=max(self.views - 1, 1))
         self._last: tuple[int, np.ndarray] | None = None
@@ -222,6 +234,8 @@ class LPNRuntime:
             color = np.asarray(Image.fromarray(color).resize((mw, mh), Image.BILINEAR))
             depth = np.asarray(Image.fromarray(depth.astype(np.float32)).resize((mw, mh), Image.NEAREST))
             k = scale_intrinsics(k, mw / w, mh / h)
+        if self.tone is not None:
+            color = self.tone(color)
         rgb = (np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32) / 255.0)[None]
         # One-pixel gaps (a registration moiré on real sensors) filled as in training.
         d = _core.fill_thin_depth_holes(np.ascontiguousarray(depth, dtype=np.float32))[None, None]

@@ -26,6 +26,7 @@ from ..classes import NUM_CLASSES
 from ..datasets import Dataset
 from ..evaluation import confusion_matrix, scores
 from ..models.lpn import LPN, LPNConfig
+from ..tone import tone_range
 from . import common
 from .common import CheckpointError, device_for, distributed, enet_weights, to_device, weighted_ce
 from .samples import Augment, MultiViewSamples
@@ -99,10 +100,20 @@ def load_checkpoint(path: Path, expect: LPNConfig | None = None) -> dict[str, An
 
 
 def load_model(path: Path, expect: LPNConfig | None = None) -> LPN:
-    ckpt = load_checkpoint(path, expect)
+    return model_of(load_checkpoint(path, expect))
+
+
+def model_of(ckpt: dict[str, Any]) -> LPN:
+    """The model a loaded checkpoint (`load_checkpoint`) holds, in eval mode."""
     model = LPN(ckpt["config"])
     model.load_state_dict(ckpt["model"])
     return model.eval()
+
+
+def export_metadata(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """What an export of a loaded checkpoint records beyond the model: the tone range of
+    its training sequences (`semlaps.tone`), which checkpoints from before it lack."""
+    return {"tone_range": ckpt["tone_range"]} if "tone_range" in ckpt else {}
 
 
 def with_warp(model: LPN, warp: str) -> LPN:
@@ -181,6 +192,8 @@ def train(options: TrainOptions, train_sets: Sequence[Dataset], val_sets: Sequen
     else:
         weights = enet_weights(label_histogram(train_sets))
     weight = torch.from_numpy(weights).to(device)
+    # The brightness and contrast the net learns from, for the runtime to match (`semlaps.tone`).
+    tone = tone_range(train_sets).to_dict() if rank == 0 else None
 
     model = LPN(options.model, options.backbone_weights).to(device)
     sampler = DistributedSampler(samples, world, rank, shuffle=True, seed=options.seed) if world > 1 else None
@@ -251,6 +264,7 @@ def train(options: TrainOptions, train_sets: Sequence[Dataset], val_sets: Sequen
                 "history": history,
                 "options": options.to_dict(),
                 "class_weights": weights.tolist(),
+                "tone_range": tone,
             }
             save_checkpoint(last, state)
             if val is not None and record["val"]["miou"] > best:
