@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from semlaps import _core
 from semlaps.synthetic import SyntheticSequence
@@ -66,6 +67,15 @@ def test_run_reads_settings_from_yaml_and_refuses_unknown_ones(tmp_path):
     cfg.write_text("key_evry: 5\n")
     r = semlaps("run", SPEC.format(frames=10), "--config", str(cfg), "--out", str(out))
     assert r.returncode == 1 and "unknown setting(s) key_evry" in r.stderr and "Traceback" not in r.stderr
+    cfg.write_text("qpos: nope\n")
+    r = semlaps("run", SPEC.format(frames=10), "--config", str(cfg), "--out", str(out))
+    assert r.returncode == 1 and "qpos must be true or false, got 'nope'" in r.stderr and "Traceback" not in r.stderr
+    # A whole number where a number is asked for is one; the config written next to the
+    # outputs holds it as such.
+    r = semlaps("run", SPEC.format(frames=10), "--oracle-labels", "--set", "qpos=false", "--set", "max_depth=9",
+                "--out", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert yaml.safe_load((out / "latest" / "config.yaml").read_text())["max_depth"] == 9.0
 
 
 def test_run_bad_inputs_give_a_clear_error(tmp_path):
@@ -80,6 +90,12 @@ def test_run_bad_inputs_give_a_clear_error(tmp_path):
     cases.append((("run", SPEC.format(frames=2), "--oracle-labels", "--out", str(blocker / "o")), "not writable"))
     bad_turn = ("run", SPEC.format(frames=2), "--set", "key_turn_deg=-5", "--out", str(tmp_path / "o"))
     cases.append((bad_turn, "key_turn_deg must be a number of at least 0 (0: never), got -5"))
+    # Values of the wrong type, named with what they must be (not a traceback from deep inside).
+    for setting, message in (("key_every=abc", "key_every must be a whole number, got 'abc'"),
+                             ("frame_labels=nope", "frame_labels must be true or false, got 'nope'"),
+                             ("voxel_size=true", "voxel_size must be a number, got True"),
+                             ("lpn_model=3", "lpn_model must be a text (or null), got 3")):  # fmt: skip
+        cases.append((("run", SPEC.format(frames=2), "--set", setting, "--out", str(tmp_path / "o")), message))
     for args, message in cases:
         r = semlaps(*args)
         assert r.returncode == 1, (args, r.stderr)

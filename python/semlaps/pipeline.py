@@ -22,6 +22,7 @@ import os
 import signal
 import threading
 import time
+import typing
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -82,11 +83,14 @@ class MapperConfig:
         return cls().updated(data, str(path))
 
     def updated(self, values: dict[str, Any], where: str = "config") -> MapperConfig:
+        """This config with `values` (by setting name) in place; an unknown name, or a value
+        of the wrong type (`key_every: abc`, `qpos: nope`), is a ValueError naming it."""
         known = {f.name: f for f in dataclasses.fields(self)}
         unknown = sorted(set(values) - set(known))
         if unknown:
             raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(known)}")
-        return dataclasses.replace(self, **values)
+        types = typing.get_type_hints(type(self))
+        return dataclasses.replace(self, **{name: _typed(where, name, v, types[name]) for name, v in values.items()})
 
     def dump(self, path: Path) -> None:
         path.write_text(yaml.safe_dump(dataclasses.asdict(self), sort_keys=False))
@@ -352,6 +356,27 @@ def labels_at(
     found = nearest >= 0
     out[found] = labels[nearest[found]]
     return out
+
+
+def _typed(where: str, name: str, value: Any, hint: Any) -> Any:
+    """`value` as setting `name` of type `hint` takes it (bool, int, float, str, or one of
+    them or None), or a ValueError saying what it must be. A whole number is a float too,
+    but neither takes a bool."""
+    kinds = [k for k in typing.get_args(hint) if k is not type(None)] or [hint]
+    if value is None and type(None) in typing.get_args(hint):
+        return None
+    kind = kinds[0]
+    if kind is bool and isinstance(value, bool):
+        return value
+    if kind is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if kind is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if kind is str and isinstance(value, str):
+        return value
+    words = {bool: "true or false", int: "a whole number", float: "a number", str: "a text"}
+    also = " (or null)" if type(None) in typing.get_args(hint) else ""
+    raise ValueError(f"{where}: {name} must be {words.get(kind, kind)}{also}, got {value!r}")
 
 
 def _since(t: float) -> float:
