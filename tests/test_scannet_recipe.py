@@ -79,6 +79,19 @@ def test_recipe_errors_are_one_line(tmp_path, tree):
     assert r.returncode == 1 and "takes a recipe" in r.stderr
     r = _cli("eval-scannet", *args, "--config", "no-such-recipe")
     assert r.returncode == 1 and "scannet" in r.stderr  # lists the packaged recipes
+    # Values of the wrong kind are refused as the command line would refuse them (argparse
+    # itself converts only the defaults that are strings).
+    wrong = [
+        ("train-segconv:\n    k: 2.5", "--k: invalid value 2.5"),
+        ("train-segconv:\n    no_augment: maybe", "--no-augment is a switch: true or false"),
+        ("make-segments:\n    recipe: nonsense", "--recipe must be one of pipeline, mesh"),
+    ]
+    for section, message in wrong:
+        bad.write_text(f"commands:\n  {section}\n")
+        command = section.split(":")[0]
+        more = ["--train", str(tmp_path)] if command == "train-segconv" else [str(tree / "scans")]
+        r = _cli(command, *more, "--out", str(tmp_path), "--config", str(bad))
+        assert r.returncode == 1 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_the_recipe_runs_every_stage_from_the_split_lists(tmp_path, tree):

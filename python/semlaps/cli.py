@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -289,14 +290,38 @@ def _apply_recipe(parser: argparse.ArgumentParser, args: argparse.Namespace, arg
         config = recipes.load(args.config, args.command, takes_mapper=hasattr(args, "set"))
     except ValueError as e:
         raise CliError(str(e)) from e
-    dests = {a.dest for a in command._actions} - {"help", "config"}
-    unknown = sorted(set(config.options) - dests)
+    actions = {a.dest: a for a in command._actions if a.dest not in ("help", "config")}
+    unknown = sorted(set(config.options) - set(actions))
     if unknown:
         raise CliError(f"{config.source}: {args.command} has no option(s) {', '.join(unknown)}")
-    command.set_defaults(**config.options)
+    where = f"{config.source}: {args.command}"
+    command.set_defaults(**{k: _recipe_value(where, actions[k], v) for k, v in config.options.items()})
     args = parser.parse_args(argv)
     args.loaded_config = config  # the pipeline settings, for config_from_args
     return args
+
+
+def _recipe_value(where: str, action: argparse.Action, value: Any) -> Any:
+    """A recipe's value for an option, checked and converted as the option would take it
+    on the command line: argparse converts only the defaults that are strings, so a
+    number of the wrong kind (`k: 2.5` for a whole number) would pass unchecked."""
+    name = "--" + action.dest.replace("_", "-")
+    if action.nargs == 0:  # a switch
+        if not isinstance(value, bool):
+            raise CliError(f"{where}: {name} is a switch: true or false, got {value!r}")
+        return value
+    many = action.nargs in ("+", "*") or isinstance(action.nargs, int)
+    items = value if many and isinstance(value, list) else [value]
+    out = []
+    for item in items:
+        try:
+            x = action.type(str(item)) if callable(action.type) else item
+        except (TypeError, ValueError, argparse.ArgumentTypeError) as e:
+            raise CliError(f"{where}: {name}: invalid value {item!r} ({e})") from e
+        if action.choices is not None and x not in action.choices:
+            raise CliError(f"{where}: {name} must be one of {', '.join(map(str, action.choices))}, got {item!r}")
+        out.append(x)
+    return out if many else out[0]
 
 
 def main(argv: list[str] | None = None) -> int:
