@@ -59,6 +59,11 @@ def main() -> None:
             cells = " ".join(f"{m:9.1f}" for m in medians)
             name = Path(model).name if model else "shipped"
             print(f"{size:8s} {key_every:9d} {cells} {native:9.1f} {total:9.1f} {fps:6.1f}  {name}")
+            work = mapper.work_summary()
+            print(
+                f"{'':18s} segments per key-frame, median: {work['segments']:.0f} in the map, "
+                f"{work['segments_changed']:.0f} changed by QPOS, {work['segconv_rows']:.0f} re-run by SegConvNet"
+            )
             if args.lpn_parts:
                 mapper.finish_timing()
                 parts = ", ".join(f"{s.removeprefix('lpn_')} {np.median([r[s] for r in keys]):.1f}" for s in LPN_STAGES)

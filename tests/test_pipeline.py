@@ -41,7 +41,8 @@ def test_run_with_oracle_labels_then_eval(tmp_path, gt_mesh):
     assert summary["complete"] and summary["frames"] == 40 and summary["key_frames"] == 20
     assert summary["up"] == "z"  # the synthetic rooms' vertical, found from the camera poses
     assert summary["segments"] > 10
-    assert "integrate" in r.stdout and "Hz" in r.stdout
+    assert "integrate" in r.stdout and "Hz" in r.stdout and "re-run by SegConvNet" in r.stdout
+    assert summary["work"]["segments"] > 10 and "segconv_rows" in (run / "timing.csv").read_text().splitlines()[0]
     assert "oracle_labels: true" in (run / "config.yaml").read_text()
     seg = np.load(run / "segments.npz")
     assert len(seg["voxels"]) == len(seg["segments"]) > 0
@@ -400,6 +401,30 @@ def test_one_pixel_depth_gaps_get_labels_too():
     # Measured: 0.88 of the gap pixels as without the gaps, 0.89 labelled (0.997 without them):
     # depth filled across an edge can land between two surfaces.
     assert (lines[gaps] == full[gaps]).mean() > 0.8 and (lines[gaps] > 0).mean() > 0.8
+
+
+def test_timing_rows_count_the_segments_each_key_frame_changed_and_re_ran():
+    from semlaps.pipeline import WORK, Mapper, MapperConfig
+
+    seq = SyntheticSequence(seed=5, frames=120, width=80, height=60, sensor="kinect")
+    mapper = Mapper(MapperConfig(oracle_labels=True, key_every=10, frame_labels=False))
+    rows = []
+    for i in range(len(seq)):
+        r = mapper.step(seq[i])
+        assert r.work == {name: mapper.timings[-1][name] for name in WORK}
+        if not r.key_frame:
+            assert r.work == dict.fromkeys(WORK, 0)
+            continue
+        assert r.work["segments"] == mapper.segments.segment_count
+        if r.work["segments"]:
+            assert r.work["segconv_rows"] == mapper.refiner.last.recomputed <= r.work["segments"]
+        rows.append(r.work)
+    first = next(w for w in rows if w["segments"])
+    assert first["segments_changed"] == first["segconv_rows"] == first["segments"]  # all of them new
+    # Later, the segments that neither changed nor see a change within reach are not re-run.
+    # Measured: 1262 of 1305 and 1267 of 1351 on the last two key-frames.
+    assert any(0 < w["segconv_rows"] < w["segments"] for w in rows)
+    assert mapper.work_summary()["segments"] == np.median([w["segments"] for w in rows])
 
 
 def test_frame_labels_can_be_turned_off():

@@ -135,7 +135,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     seen = seq.visible_vertices(gt["vertices"], every=5)
     fused, coverage = evaluate_on_mesh(mapper.map, gt["vertices"], gt["labels"], mask=seen)
     print(f"map: {summary['blocks']} blocks, {summary['triangles']} triangles, {summary['segments']} segments")
-    print(timing_table(summary["timing"]))
+    print(timing_table(summary["timing"], summary["work"]))
     print(f"3D scores ({source}) on the {100 * coverage:.0f} % of the ground-truth mesh the walk saw:")
     print(f"  Bayesian fusion:    mIoU {100 * fused.miou:.1f}  mAcc {100 * fused.macc:.1f}")
     r = mapper.refined

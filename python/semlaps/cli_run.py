@@ -76,7 +76,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from e
     print(f"{summary['frames']} frames ({summary['key_frames']} key-frames, labels: {summary['labeller']})")
     print(f"map: {summary['blocks']} blocks, {summary['triangles']} triangles, {summary['segments']} segments")
-    print(timing_table(summary["timing"]))
+    print(timing_table(summary["timing"], summary["work"]))
     print(f"outputs in {folder} (also {out / 'latest'}): mesh.ply, mesh_rgb.ply, map.semlaps, timing.csv")
     return 0
 
@@ -96,7 +96,7 @@ def open_run_dataset(args: argparse.Namespace):
     return McapDataset(args.data, **chosen)
 
 
-def timing_table(timing: dict[str, dict[str, float]]) -> str:
+def timing_table(timing: dict[str, dict[str, float]], work: dict[str, float] | None = None) -> str:
     lines = [f"{'stage':14s} {'median ms':>10s} {'p90 ms':>8s}   (key-frames)"]
     for stage in (*STAGES, "total"):
         rows = [(stage, stage)]
@@ -110,6 +110,11 @@ def timing_table(timing: dict[str, dict[str, float]]) -> str:
     if every:
         hz = 1000.0 / every["median_ms"] if every["median_ms"] > 0 else float("inf")
         lines.append(f"{'all frames':14s} {every['median_ms']:10.1f} {every['p90_ms']:8.1f}   ({hz:.1f} Hz median)")
+    if work and work.get("segments"):
+        lines.append(
+            f"segments per key-frame (median): {work['segments']:.0f} in the map, {work['segments_changed']:.0f}"
+            f" changed by QPOS, {work['segconv_rows']:.0f} re-run by SegConvNet"
+        )
     return "\n".join(lines)
 
 

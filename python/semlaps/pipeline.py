@@ -42,6 +42,10 @@ from .segments import Z_UP, FloorTracker, MapSegments, TooFewSegments, map_segme
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
 #: The LPN's parts, timed with `lpn_profile` (the paper's LPN timing table).
 LPN_STAGES = ("lpn_encoder", "lpn_reprojection", "lpn_decoder")
+# What a key-frame's segment stages had to do, beside their times (0 on other frames):
+# the segments in the map after QPOS, those QPOS created, changed or removed, and those
+# whose labels SegConvNet re-ran (the changed ones and all their outputs could reach).
+WORK = ("segments", "segments_changed", "segconv_rows")
 
 
 @dataclass
@@ -107,6 +111,7 @@ class FrameResult:
     labels: np.ndarray | None
     lpn_labels: np.ndarray | None = None
     ms: dict[str, float] = field(default_factory=dict)
+    work: dict[str, int] = field(default_factory=dict)  # see `WORK`
 
 
 class Mapper:
@@ -161,6 +166,7 @@ class Mapper:
     def step(self, frame: Frame) -> FrameResult:
         cfg = self.config
         ms = dict.fromkeys(STAGES, 0.0)
+        work = dict.fromkeys(WORK, 0)
         t = start = time.perf_counter()
         integrated = self.map.integrate(frame.depth, frame.intrinsics, frame.pose, frame.color)
         pose = np.asarray(frame.pose, np.float64)  # a valid pose: integrate checked it
@@ -188,14 +194,19 @@ class Mapper:
                 )
                 self._qpos_revision = self.map.revision
                 ms["fusion"], ms["qpos"] = fused["ms"], changes["ms"]
+                work["segments"] = self.segments.segment_count
+                work["segments_changed"] = sum(len(changes[k]) for k in ("created", "changed", "removed"))
             else:
                 t = time.perf_counter()
                 self.map.fuse(*fusion, blocks=integrated["blocks"])
                 ms["fusion"] = _since(t)
             if self.refiner is not None and self._key_frames % cfg.segconv_every == 0:
                 t = time.perf_counter()
+                last = self.refiner.last
                 self.refine()
                 ms["segconv"] = _since(t)
+                if self.refiner.last is not last:  # it ran (not: too few segments yet)
+                    work["segconv_rows"] = self.refiner.last.recomputed
             self._key_frames += 1
         lpn_labels = labels
         if cfg.frame_labels:
@@ -204,10 +215,10 @@ class Mapper:
             ms["labels"] = _since(t)
         # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
         ms["total"] = _since(start)
-        self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms})
+        self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms, **work})
         if key and self.runtime is not None:
             self._lpn_rows.append(self.timings[-1])
-        return FrameResult(frame.index, key, labels, lpn_labels, ms)
+        return FrameResult(frame.index, key, labels, lpn_labels, ms, work)
 
     def _is_key_frame(self, pose: np.ndarray) -> bool:
         """The first frame, `key_every` frames after the last key-frame, or sooner where the
@@ -314,6 +325,11 @@ class Mapper:
                         "p90_ms": float(np.percentile(values, 90)),
                     }
         return out
+
+    def work_summary(self) -> dict[str, float]:
+        """The median over key-frames of each count in `WORK`."""
+        rows = [r for r in self.timings if r["key_frame"]]
+        return {name: float(np.median([r[name] for r in rows])) for name in WORK} if rows else {}
 
 
 class Refined:
@@ -429,6 +445,7 @@ def write_outputs(mapper: Mapper, run: Path, complete: bool) -> dict[str, Any]:
         "refined": mapper.refined is not None,
         "up": mapper.vertical_axis,
         "timing": mapper.timing_summary(),
+        "work": mapper.work_summary(),
     }
     (run / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
