@@ -42,9 +42,9 @@ from .segments import Z_UP, FloorTracker, MapSegments, TooFewSegments, map_segme
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
 #: The LPN's parts, timed with `lpn_profile` (the paper's LPN timing table).
 LPN_STAGES = ("lpn_encoder", "lpn_reprojection", "lpn_decoder")
-# What a key-frame's segment stages had to do, beside their times (0 on other frames):
-# the segments in the map after QPOS, those QPOS created, changed or removed, and those
-# whose labels SegConvNet re-ran (the changed ones and all their outputs could reach).
+#: What a key-frame's segment stages had to do, beside their times (0 on other frames):
+#: the segments in the map after QPOS, those QPOS created, changed or removed, and those
+#: whose labels SegConvNet re-ran (the changed ones and those a change reaches through its layers).
 WORK = ("segments", "segments_changed", "segconv_rows")
 
 
