@@ -314,3 +314,29 @@ def test_class_planes_become_pixels_as_numpy_would_make_them():
         assert labels.dtype == np.uint8 and np.array_equal(labels, scores.argmax(axis=0))
     with pytest.raises(TypeError):
         _core.class_planes_to_pixels(scores.astype(np.float64))
+
+
+def test_upsampled_labels_are_those_of_the_scores_upsampled_as_torch_does():
+    """The labels of a net's stride-4 scores at the frame's size: the arg-max of the scores
+    upsampled bilinearly with half-pixel centres (torch's align_corners=False), by a whole
+    factor or not; bad sizes are refused with a clear error."""
+    scores = np.random.default_rng(2).standard_normal((21, 15, 20)).astype(np.float32)
+
+    def bilinear(n_in: int, n_out: int) -> np.ndarray:
+        """(n_out, n_in) interpolation weights of one axis."""
+        at = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, None)
+        first = np.minimum(np.floor(at).astype(int), n_in - 1)
+        w = np.zeros((n_out, n_in))
+        np.add.at(w, (np.arange(n_out), first), 1 - (at - first))
+        np.add.at(w, (np.arange(n_out), np.minimum(first + 1, n_in - 1)), at - first)
+        return w
+
+    for h, w in ((60, 80), (45, 67)):
+        up = np.einsum("yi,cij,xj->cyx", bilinear(15, h), scores.astype(np.float64), bilinear(20, w))
+        labels = _core.upsampled_labels(scores, h, w)
+        assert labels.shape == (h, w) and labels.dtype == np.uint8
+        top2 = np.sort(up, axis=0)[-2:]
+        clear = top2[1] - top2[0] > 1e-4  # near ties may fall either way in float32
+        assert clear.mean() > 0.95 and np.array_equal(labels[clear], up.argmax(axis=0)[clear])
+    with pytest.raises(ValueError, match="cannot upsample"):
+        _core.upsampled_labels(scores, 0, 80)

@@ -21,6 +21,7 @@ __all__ = [
     "felzenszwalb_voxels",
     "supervoxel_mesh",
     "supervoxel_voxels",
+    "upsampled_labels",
     "label_components",
     "nearest_points",
     "qpos_mesh",
@@ -256,6 +257,7 @@ def supervoxel_voxels(
 def class_planes_to_pixels(
     planes: NDArray[np.float32], softmax: bool = False
 ) -> tuple[NDArray[np.float32], NDArray[np.uint8]]: ...
+def upsampled_labels(planes: NDArray[np.float32], height: int, width: int) -> NDArray[np.uint8]: ...
 def fill_thin_depth_holes(depth: NDArray[np.float32]) -> NDArray[np.float32]: ...
 def nearest_points(
     reference: NDArray[np.float32], queries: NDArray[np.float32], radius: float

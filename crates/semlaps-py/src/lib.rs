@@ -110,6 +110,25 @@ fn class_planes_to_pixels<'py>(
     Ok((probs.into_pyarray(py), labels.into_pyarray(py)))
 }
 
+/// The most likely class of each pixel of a segmentation net's class scores (C, h, w)
+/// float32, bilinearly upsampled to (height, width) as torch's
+/// `interpolate(..., align_corners=False)` would: (height, width) uint8, the first of
+/// equal scores. Only the labels are computed, not the upsampled scores.
+#[pyfunction]
+fn upsampled_labels<'py>(
+    py: Python<'py>,
+    planes: PyReadonlyArray3<'py, f32>,
+    height: usize,
+    width: usize,
+) -> PyResult<Bound<'py, PyArray2<u8>>> {
+    let a = planes.as_array();
+    let (c, h, w) = (a.shape()[0], a.shape()[1], a.shape()[2]);
+    let data = map::contiguous(&a);
+    let labels = run(py, || semlaps_core::map::upsampled_labels(&data, c, (h, w), (height, width)))?;
+    let labels = Array2::from_shape_vec((height, width), labels).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(labels.into_pyarray(py))
+}
+
 /// A depth image (H, W) float32 metres as the segmentation network takes it: its
 /// one-pixel gaps (invalid pixels between two valid neighbours on opposite sides)
 /// filled with the neighbours' mean; wider holes stay 0.
@@ -337,6 +356,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(apply_depth_noise, m)?)?;
     m.add_function(wrap_pyfunction!(nearest_points, m)?)?;
     m.add_function(wrap_pyfunction!(class_planes_to_pixels, m)?)?;
+    m.add_function(wrap_pyfunction!(upsampled_labels, m)?)?;
     m.add_function(wrap_pyfunction!(fill_thin_depth_holes, m)?)?;
     m.add_class::<mcap::McapRgbd>()?;
     m.add_class::<sens::SensFile>()?;

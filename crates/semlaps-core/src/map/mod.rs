@@ -17,14 +17,16 @@ mod fusion;
 mod integrate;
 mod mesh;
 pub mod persist;
+mod scores;
 mod surface;
 mod transfer;
 
 use rustc_hash::FxHashMap;
 
-pub use fusion::{class_planes_to_pixels, FuseUpdate, Fusion, ProbabilityImage, Scores};
+pub use fusion::{FuseUpdate, Fusion, ProbabilityImage};
 pub use integrate::Update;
 pub(crate) use mesh::argmax;
+pub use scores::{class_planes_to_pixels, upsampled_labels, Scores};
 pub use surface::{BlockSurface, Surface, SurfacePoint};
 pub use transfer::Transfer;
 
