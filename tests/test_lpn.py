@@ -298,8 +298,12 @@ def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
     f = frames[0]
     rgb = torch.from_numpy(f.color).permute(2, 0, 1)[None].float() / 255
     with torch.no_grad():
-        alone = torch.softmax(model.upsample(model.decode(model.encode(rgb, torch.from_numpy(f.depth)[None, None]))), 1)
-    assert np.abs(single(f).probs - alone[0].permute(1, 2, 0).numpy()).max() < 1e-4
+        logits4 = model.decode(model.encode(rgb, torch.from_numpy(f.depth)[None, None]))
+    # Probabilities at the decoder's stride 4; labels of the logits upsampled as in training.
+    pred = single(f)
+    assert np.abs(pred.probs - torch.softmax(logits4, 1)[0].permute(1, 2, 0).numpy()).max() < 1e-4
+    agree = pred.labels == model.upsample(logits4)[0].argmax(0).numpy()
+    assert agree.mean() > 0.999, agree.mean()
     for views in (1, 2, 3):
         rt = LPNRuntime(path, views=views, key_every=1)
         used = [rt(f).views for f in frames]
@@ -308,16 +312,55 @@ def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
         LPNRuntime(path, views=4)
 
 
+def _upsampled_in_the_graph(path: Path):
+    """The export at `path` as exports were before they ended at the decoder's stride: the
+    logits upsampled to the input size in the graph (bilinear, half-pixel centres)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    assert proto.graph.output[0].name == "logits"
+    h = onnx.helper
+    factors = onnx.numpy_helper.from_array(np.array([1, 1, 4, 4], np.float32))
+    scales = h.make_node("Constant", [], ["scales"], value=factors)
+    resize = h.make_node(
+        "Resize", ["logits4", "", "scales"], ["logits"], mode="linear", coordinate_transformation_mode="half_pixel"
+    )
+    for node in proto.graph.node:
+        node.output[:] = ["logits4" if o == "logits" else o for o in node.output]
+    proto.graph.node.extend([scales, resize])
+    del proto.graph.output[0].type.tensor_type.shape.dim[:]
+    return proto
+
+
+def test_exports_with_logits_at_the_input_size_still_run_and_give_the_same_labels(trained, tmp_path):
+    """Exports end in the decoder's stride-4 logits; one from before, which upsampled them
+    to the input size in the graph, gives probabilities there and the same labels."""
+    import onnx
+
+    path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
+    old = tmp_path / "old.onnx"
+    onnx.save(_upsampled_in_the_graph(path), str(old))
+    new_rt, old_rt = LPNRuntime(path, key_every=1), LPNRuntime(old, key_every=1)
+    for f in _frames(3):
+        a, b = new_rt(f), old_rt(f)
+        assert a.probs.shape == (SIZE[0] // 4, SIZE[1] // 4, 21) and b.probs.shape == (*SIZE, 21)
+        np.testing.assert_allclose(b.probs.sum(axis=2), 1.0, atol=1e-5)
+        agree = (a.labels == b.labels).mean()
+        assert agree > 0.999, agree
+
+
 def test_exports_with_probabilities_still_run_and_give_the_same_labels(trained, tmp_path):
     """Exports end in the logits, whose softmax the runtime takes natively; an export from
-    before that (a Softmax node last, no `scores` in the metadata) gives the same."""
+    before that (a Softmax node after the upsampling, no `scores` in the metadata) gives
+    the same as one with the upsampled logits."""
     import json
 
     import onnx
 
     path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
-    proto = onnx.load(str(path))
-    assert proto.graph.output[0].name == "logits"
+    proto = _upsampled_in_the_graph(path)
+    logits = tmp_path / "logits.onnx"
+    onnx.save(proto, str(logits))
     softmax = onnx.helper.make_node("Softmax", ["logits"], ["probs"], axis=1)
     proto.graph.node.append(softmax)
     proto.graph.output[0].name = "probs"
@@ -327,7 +370,7 @@ def test_exports_with_probabilities_still_run_and_give_the_same_labels(trained, 
     entry.value = json.dumps(meta)
     old = tmp_path / "old.onnx"
     onnx.save(proto, str(old))
-    new_rt, old_rt = LPNRuntime(path, key_every=1), LPNRuntime(old, key_every=1)
+    new_rt, old_rt = LPNRuntime(logits, key_every=1), LPNRuntime(old, key_every=1)
     assert new_rt.logits and not old_rt.logits
     for f in _frames(3):
         a, b = new_rt(f), old_rt(f)
@@ -417,7 +460,7 @@ def test_runtime_rejects_bad_inputs(trained, tmp_path):
     # Frames of another size are resized to the model's, labels come back at the frame's.
     big = SyntheticSequence(seed=2, frames=1, width=256, height=192, sensor="exact")[0]
     pred = rt(big)
-    assert pred.probs.shape == (96, 128, 21) and pred.labels.shape == (192, 256)
+    assert pred.probs.shape == (24, 32, 21) and pred.labels.shape == (192, 256)
     other = tmp_path / "other.onnx"
     import onnx
 
@@ -504,7 +547,7 @@ def test_the_shipped_model_runs_on_the_real_hololens_sequence(hololens):
     for i in range(0, 24, 2):
         pred = rt(ds[i])
         used.append(pred.views)
-        assert pred.labels.shape == ds[i].depth.shape and pred.probs.shape == (240, 320, 21)
+        assert pred.labels.shape == ds[i].depth.shape and pred.probs.shape == (60, 80, 21)
         np.testing.assert_allclose(pred.probs.sum(axis=2), 1.0, atol=1e-4)
     assert used[0] == 1 and max(used) == 3 and rt.resets == 0
 

@@ -1,6 +1,7 @@
 //! Voxel-map speed on recorded synthetic frames (a room walked through at 640x480):
 //! integration at 2 cm and 1 cm voxels, Bayesian fusion of a 320x240x21 probability
-//! image, and extraction of the surface a frame changed. Set RAYON_NUM_THREADS=1 for
+//! image and of an 80x60x21 one (the shipped LPN's stride-4 output), and extraction of
+//! the surface a frame changed. Set RAYON_NUM_THREADS=1 for
 //! single-core figures.
 
 use std::time::{Duration, Instant};
@@ -45,7 +46,7 @@ fn map_with(rec: &Recorded, voxel_size: f32) -> VoxelMap {
 /// label stores out of the caches (the criterion loop below fuses frame after frame into
 /// the same map and keeps them warm). The recorded walk is mapped three times over and
 /// the key-frames of the last two passes are timed: median ms, and voxels fused.
-fn fusion_in_sequence(rec: &Recorded, probs: &[f32]) -> (f64, usize) {
+fn fusion_in_sequence(rec: &Recorded, probs: &[f32], (width, height): (usize, usize)) -> (f64, usize) {
     let mut map = VoxelMap::new(MapConfig::default()).unwrap();
     let (mut ms, mut voxels) = (Vec::new(), Vec::new());
     for pass in 0..3 {
@@ -54,7 +55,7 @@ fn fusion_in_sequence(rec: &Recorded, probs: &[f32]) -> (f64, usize) {
             if i % 4 == 0 {
                 // Written just before, as the network's output is in the pipeline.
                 let fresh = probs.to_vec();
-                let img = ProbabilityImage { data: &fresh, width: 320, height: 240, classes: 21 };
+                let img = ProbabilityImage { data: &fresh, width, height, classes: 21 };
                 let t = Instant::now();
                 let fused = map.fuse_in(&img, d, &rec.k, p, 0.05, Some(&changed)).unwrap();
                 if pass > 0 {
@@ -86,12 +87,10 @@ fn bench_map(c: &mut Criterion) {
         });
     }
     let mut map = map_with(&rec, 0.02);
-    let probs: Vec<f32> = (0..320 * 240).flat_map(|px| (0..21).map(move |c| ((px + c) % 21) as f32 / 210.0)).collect();
-    let (median, voxels) = fusion_in_sequence(&rec, &probs);
-    println!(
-        "fuse 320x240x21 in sequence (key-frame fused after its integration, 3 frames integrated in between): \
-         median {median:.2} ms, {voxels} voxels fused"
-    );
+    let probability_image = |w: usize, h: usize| -> Vec<f32> {
+        (0..w * h).flat_map(|px| (0..21).map(move |c| ((px + c) % 21) as f32 / 210.0)).collect()
+    };
+    let probs = probability_image(320, 240);
     let mut i = 0;
     c.bench_function("fuse 320x240x21 into a room map", |b| {
         b.iter(|| {
@@ -106,14 +105,25 @@ fn bench_map(c: &mut Criterion) {
     let hints: Vec<_> =
         rec.frames.iter().map(|(d, col, p)| scratch.integrate(d, Some(col), &rec.k, p).unwrap().blocks).collect();
     drop(scratch);
-    c.bench_function("fuse 320x240x21 into a room map, in the blocks integration changed", |b| {
-        b.iter(|| {
-            i = (i + 1) % rec.frames.len();
-            let (d, _, p) = &rec.frames[i];
-            let img = ProbabilityImage { data: &probs, width: 320, height: 240, classes: 21 };
-            map.fuse_in(&img, d, &rec.k, p, 0.05, Some(&hints[i])).unwrap()
-        })
-    });
+    for (width, height) in [(320, 240), (80, 60)] {
+        let probs = probability_image(width, height);
+        let (median, voxels) = fusion_in_sequence(&rec, &probs, (width, height));
+        println!(
+            "fuse {width}x{height}x21 in sequence (key-frame fused after its integration, 3 frames integrated in \
+             between): median {median:.2} ms, {voxels} voxels fused"
+        );
+        c.bench_function(
+            &format!("fuse {width}x{height}x21 into a room map, in the blocks integration changed"),
+            |b| {
+                b.iter(|| {
+                    i = (i + 1) % rec.frames.len();
+                    let (d, _, p) = &rec.frames[i];
+                    let img = ProbabilityImage { data: &probs, width, height, classes: 21 };
+                    map.fuse_in(&img, d, &rec.k, p, 0.05, Some(&hints[i])).unwrap()
+                })
+            },
+        );
+    }
     c.bench_function("surface changed by one frame", |b| {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;

@@ -5,8 +5,10 @@ re-projection of the cached prior views, the fusion and the decoder. The slot ax
 the prior inputs is dynamic, so the runtime passes only the views it uses (the cost
 grows with them); `prior_valid` marks filled slots, so an empty slot (all the runtime
 passes for a first frame) works too. `slots` M is the most the runtime keeps. It returns the
-class logits at the input size (the runtime takes their softmax natively: onnxruntime's
-Softmax over the class axis was most of the graph's time) and the current frame's cache
+class logits at the decoder's resolution, stride 4 (the runtime takes their softmax natively,
+as onnxruntime's Softmax over the class axis was most of the graph's time, and fusion reads
+them there; exports before upsampled them to the input size, which cost a 16 times larger
+softmax and probability image for no new information), and the current frame's cache
 entry (its latent priors, or its stride-4 logits for late fusion), which the runtime
 keeps for later frames.
 
@@ -70,7 +72,7 @@ class FrameStep(nn.Module):
             logits4, cache = fused[0], [own4]
         else:
             logits4, cache = m.decode(latents), []
-        return (m.upsample(logits4), *cache)
+        return (logits4, *cache)
 
 
 def example_inputs(model: LPN, size: tuple[int, int], slots: int) -> tuple[torch.Tensor, ...]:

@@ -39,8 +39,10 @@ class ModelError(ValueError):
 
 @dataclass(frozen=True)
 class Prediction:
-    """probs: (h, w, 21) float32 class probabilities at the model's resolution;
-    labels: (H, W) uint8 arg-max at the input frame's resolution; views: how many views
+    """probs: (h, w, 21) float32 class probabilities at the network's output resolution
+    (stride 4 of its input; the input size for exports from before); labels: (H, W)
+    uint8, the arg-max of the scores bilinearly upsampled to the input frame's
+    resolution; views: how many views
     (this one + priors) went into it; ms: the network's time for this frame."""
 
     probs: np.ndarray
@@ -285,7 +287,8 @@ class LPNRuntime:
         start = time.perf_counter()
         outputs = self.session.run(None, feed)
         ms = 1000.0 * (time.perf_counter() - start)
-        probs, labels = _core.class_planes_to_pixels(outputs[0][0], softmax=self.logits)
+        scores = outputs[0][0]
+        probs, labels = _core.class_planes_to_pixels(scores, softmax=self.logits)
         used = 1 + min(len(self.buffer), self.views - 1)
         newest = self.buffer[-1].index if self.buffer else None
         if self.views > 1 and (newest is None or index - newest >= self.key_every):
@@ -293,7 +296,7 @@ class LPNRuntime:
         self._last = (index, pose)
         h, w = np.asarray(depth).shape
         if labels.shape != (h, w):
-            labels = np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
+            labels = _core.upsampled_labels(scores, h, w)
         return Prediction(probs, labels, used, ms)
 
     def __call__(self, frame: Frame) -> Prediction:
