@@ -312,6 +312,26 @@ def test_runtime_takes_zero_to_m_prior_views(trained, tmp_path):
         LPNRuntime(path, views=4)
 
 
+def test_labels_are_computed_when_first_read(trained, tmp_path, monkeypatch):
+    """Mapping fuses only the probabilities: a prediction's labels (and a pipeline
+    frame's LPN labels) are upsampled when first read, once."""
+    import semlaps.runtime.lpn as lpn_runtime
+    from semlaps.pipeline import Mapper, MapperConfig
+
+    calls = []
+    native = lpn_runtime._core.upsampled_labels
+    monkeypatch.setattr(lpn_runtime._core, "upsampled_labels", lambda *a: calls.append(a) or native(*a))
+    path = export_onnx(load_model(trained / "last.pt"), tmp_path / "lpn.onnx", SIZE, slots=2)
+    f = _frames(1)[0]
+    pred = LPNRuntime(path)(f)
+    assert calls == []
+    first = pred.labels
+    assert len(calls) == 1 and pred.labels is first and first.shape == f.depth.shape
+    result = Mapper(MapperConfig(lpn_model=str(path), qpos=False, segconv=False)).step(f)
+    assert result.key_frame and len(calls) == 1 and result.labels is not None
+    assert np.array_equal(result.lpn_labels, first) and len(calls) == 2
+
+
 def _upsampled_in_the_graph(path: Path):
     """The export at `path` as exports were before they ended at the decoder's stride: the
     logits upsampled to the input size in the graph (bilinear, half-pixel centres)."""

@@ -39,6 +39,9 @@ from .mapping import oracle_labeller
 from .meshes import write_mesh
 from .segments import Z_UP, FloorTracker, MapSegments, TooFewSegments, map_segments
 
+if typing.TYPE_CHECKING:
+    from .runtime.lpn import Prediction
+
 STAGES = ("integrate", "lpn", "fusion", "qpos", "segconv", "labels")
 #: The LPN's parts, timed with `lpn_profile` (the paper's LPN timing table).
 LPN_STAGES = ("lpn_encoder", "lpn_reprojection", "lpn_decoder")
@@ -103,15 +106,24 @@ class MapperConfig:
 @dataclass
 class FrameResult:
     """labels: (H, W) uint8, the map's labels seen from this frame (`Mapper.labels_in_view`),
-    or with `frame_labels` off the LPN's on key-frames and None otherwise; lpn_labels:
-    on key-frames, the LPN's own (or the oracle's) labels."""
+    or with `frame_labels` off the LPN's on key-frames and None otherwise; `lpn_labels`:
+    see there."""
 
     index: int
     key_frame: bool
     labels: np.ndarray | None
-    lpn_labels: np.ndarray | None = None
     ms: dict[str, float] = field(default_factory=dict)
     work: dict[str, int] = field(default_factory=dict)  # see `WORK`
+    # The key-frame's labeller output: the LPN's prediction, or the oracle's labels.
+    labeller: Prediction | np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def lpn_labels(self) -> np.ndarray | None:
+        """On key-frames, the LPN's own (or the oracle's) labels; the LPN's are computed
+        when first read."""
+        if self.labeller is None or isinstance(self.labeller, np.ndarray):
+            return self.labeller
+        return self.labeller.labels
 
 
 class Mapper:
@@ -176,15 +188,15 @@ class Mapper:
         if key:
             self._last_key = (self._frames, pose)
         self._frames += 1
-        labels = None
+        labeller: Prediction | np.ndarray | None = None
         if key:
             t = time.perf_counter()
             if self.runtime is not None:
-                pred = self.runtime(frame)
-                probs, labels = pred.probs, pred.labels
+                labeller = self.runtime(frame)
+                probs = labeller.probs
             else:
                 probs = oracle_labeller(frame)
-                labels = frame.labels
+                labeller = frame.labels
             ms["lpn"] = _since(t)
             fusion = (probs, frame.depth, frame.intrinsics, frame.pose, cfg.fusion_tolerance)
             if self.segments is not None:
@@ -208,17 +220,19 @@ class Mapper:
                 if self.refiner.last is not last:  # it ran (not: too few segments yet)
                     work["segconv_rows"] = self.refiner.last.recomputed
             self._key_frames += 1
-        lpn_labels = labels
+        result = FrameResult(frame.index, key, None, ms, work, labeller)
         if cfg.frame_labels:
             t = time.perf_counter()
-            labels = self.labels_in_view(frame.depth, frame.intrinsics, frame.pose)
+            result.labels = self.labels_in_view(frame.depth, frame.intrinsics, frame.pose)
             ms["labels"] = _since(t)
+        else:
+            result.labels = result.lpn_labels
         # The frame's time: less than the sum of the stages, of which fusion and QPOS overlap.
         ms["total"] = _since(start)
         self.timings.append({"frame": float(frame.index), "key_frame": float(key), **ms, **work})
         if key and self.runtime is not None:
             self._lpn_rows.append(self.timings[-1])
-        return FrameResult(frame.index, key, labels, lpn_labels, ms, work)
+        return result
 
     def _is_key_frame(self, pose: np.ndarray) -> bool:
         """The first frame, `key_every` frames after the last key-frame, or sooner where the

@@ -16,7 +16,8 @@ import shutil
 import tempfile
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +41,25 @@ class ModelError(ValueError):
 @dataclass(frozen=True)
 class Prediction:
     """probs: (h, w, 21) float32 class probabilities at the network's output resolution
-    (stride 4 of its input; the input size for exports from before); labels: (H, W)
-    uint8, the arg-max of the scores bilinearly upsampled to the input frame's
-    resolution; views: how many views
-    (this one + priors) went into it; ms: the network's time for this frame."""
+    (stride 4 of its input; the input size for exports from before); views: how many
+    views (this one + priors) went into it; ms: the network's time for this frame;
+    `labels`: see there."""
 
     probs: np.ndarray
-    labels: np.ndarray
     views: int
     ms: float
+    # What `labels` comes from: the labels themselves, or (scores (C, h, w), (H, W)).
+    _labels: np.ndarray | tuple[np.ndarray, tuple[int, int]] = field(repr=False, compare=False)
+
+    @cached_property
+    def labels(self) -> np.ndarray:
+        """(H, W) uint8: the arg-max of the scores bilinearly upsampled to the input
+        frame's resolution. Computed when first read (a few ms per frame), since mapping
+        fuses only `probs` and needs them only to score them."""
+        if isinstance(self._labels, np.ndarray):
+            return self._labels
+        scores, (h, w) = self._labels
+        return _core.upsampled_labels(scores, h, w)
 
 
 @dataclass
@@ -294,10 +305,8 @@ class LPNRuntime:
         if self.views > 1 and (newest is None or index - newest >= self.key_every):
             self.buffer.append(_KeyFrame(index, d[0], pose.astype(np.float32), [o[0] for o in outputs[1:]]))
         self._last = (index, pose)
-        h, w = np.asarray(depth).shape
-        if labels.shape != (h, w):
-            labels = _core.upsampled_labels(scores, h, w)
-        return Prediction(probs, labels, used, ms)
+        size = np.asarray(depth).shape
+        return Prediction(probs, used, ms, labels if labels.shape == size else (scores, size))
 
     def __call__(self, frame: Frame) -> Prediction:
         return self.step(frame.color, frame.depth, frame.intrinsics, frame.pose, frame.index)
