@@ -114,7 +114,8 @@ class FrameResult:
     labels: np.ndarray | None
     ms: dict[str, float] = field(default_factory=dict)
     work: dict[str, int] = field(default_factory=dict)  # see `WORK`
-    # The key-frame's labeller output: the LPN's prediction, or the oracle's labels.
+    # The key-frame's labeller output: the LPN's prediction (its probabilities and scores
+    # too, about 0.8 MB at 320x240: keep results only as long as needed), or the oracle's labels.
     labeller: Prediction | np.ndarray | None = field(default=None, repr=False)
 
     @property
