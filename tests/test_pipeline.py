@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -455,3 +456,45 @@ def test_label_images_refuse_bad_input_with_a_clear_message():
         mapper.labels_in_view(f.depth, np.diag([0.0, 1.0, 1.0]), f.pose)
     # Nothing changed: the same image as before the bad calls.
     np.testing.assert_array_equal(mapper.labels_in_view(f.depth, f.intrinsics, f.pose), mapper.step(f).labels)
+
+
+# Run in a fresh process: the threads that exist right after numpy's import are
+# OpenBLAS's workers; the script prints the CPU seconds they used while mapping.
+BLAS_THREADS_SCRIPT = """
+import os
+main = set(os.listdir("/proc/self/task"))
+import numpy as np
+workers = set(os.listdir("/proc/self/task")) - main
+
+def cpu_seconds():
+    ticks = 0
+    for tid in workers:
+        fields = open(f"/proc/self/task/{tid}/stat").read().rsplit(")", 1)[1].split()
+        ticks += int(fields[11]) + int(fields[12])  # utime, stime
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+from semlaps.pipeline import Mapper, MapperConfig
+from semlaps.synthetic import SyntheticSequence
+
+seq = SyntheticSequence(seed=5, frames=6, width=160, height=120, sensor="kinect")
+mapper = Mapper(MapperConfig(key_every=2))
+before = cpu_seconds()
+for i in range(len(seq)):
+    mapper.step(seq[i])
+print(len(workers), cpu_seconds() - before)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads thread CPU times from Linux's /proc")
+def test_openblas_threads_stay_idle_while_mapping():
+    """numpy's BLAS threads spin on the cores for about 0.1 s after a call they ran
+    (a long dot product, say), taking them from the stages that follow: the tone
+    statistics' np.dot once made the LPN, QPOS and SegConvNet twice as slow on 2 cores."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", BLAS_THREADS_SCRIPT], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    workers, seconds = out.stdout.split()
+    if int(workers) == 0:
+        pytest.skip("numpy's BLAS runs no threads here (one core)")
+    # Measured: 0.20 s over the 6 frames (3 key-frames) with the dot product, 0.00 s without.
+    assert float(seconds) < 0.05

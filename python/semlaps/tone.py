@@ -58,11 +58,14 @@ class ToneStatistics:
 
     def add(self, color: np.ndarray) -> None:
         # As float64 the sums of 0..255 and their squares stay exact (below 2^53) for any
-        # image size in practice, and the dot product is BLAS's.
+        # image size in practice. Not np.dot: a BLAS call this long wakes OpenBLAS's
+        # threads, which then spin on the cores for a while after it returns, and on a
+        # 2-core machine that halved the speed of every stage after it (the LPN, QPOS and
+        # SegConvNet all took twice as long in benches/pipeline.py).
         values = np.asarray(color, np.float64).reshape(-1)
         self.count += values.size
         self.sum += float(values.sum())
-        self.squares += float(np.dot(values, values))
+        self.squares += float(np.einsum("i,i->", values, values))
 
     @property
     def brightness(self) -> float:
