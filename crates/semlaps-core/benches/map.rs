@@ -1,15 +1,19 @@
 //! Voxel-map speed on recorded synthetic frames (a room walked through at 640x480):
 //! integration at 2 cm and 1 cm voxels, Bayesian fusion of a 320x240x21 probability
 //! image and of an 80x60x21 one (the shipped LPN's stride-4 output), and extraction of
-//! the surface a frame changed. Set RAYON_NUM_THREADS=1 for
-//! single-core figures.
+//! the surface a frame changed, and a frame's label image read from the map (fused
+//! classes alone, and segment classes first). Set RAYON_NUM_THREADS=1 for single-core
+//! figures.
 
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use semlaps_core::camera::{Intrinsics, Pose};
 use semlaps_core::map::{MapConfig, ProbabilityImage, VoxelMap};
+use semlaps_core::segment::incremental::IncrementalQpos;
+use semlaps_core::segment::QposConfig;
 use semlaps_core::synthetic::{render, sensor, trajectory, Scene, SceneConfig};
+use semlaps_core::view_labels::{labels_in_view, SegmentClasses};
 
 struct Recorded {
     k: Intrinsics,
@@ -139,6 +143,33 @@ fn bench_map(c: &mut Criterion) {
         })
     });
     c.bench_function("mesh of the room", |b| b.iter(|| map.mesh(1.0)));
+
+    // Label images as the pipeline reads them on every frame: the map fused and segmented
+    // from every 4th frame, every segment given a class.
+    let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+    let mut qpos = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
+    let img = ProbabilityImage { data: &probs, width: 320, height: 240, classes: 21 };
+    for (n, (d, col, p)) in rec.frames.iter().enumerate() {
+        let since = map.revision();
+        map.integrate(d, Some(col), &rec.k, p).unwrap();
+        if n % 4 == 0 {
+            map.fuse(&img, d, &rec.k, p, 0.05).unwrap();
+            qpos.update_from_map(&map, since, 1.0).unwrap();
+        }
+    }
+    let classes: Vec<u8> =
+        (0..=qpos.segment_ids().last().copied().unwrap_or(0)).map(|id| 1 + (id % 20) as u8).collect();
+    for with_segments in [false, true] {
+        let segments = with_segments.then_some(SegmentClasses { qpos: &qpos, classes: &classes });
+        let name = if with_segments { "segment classes first" } else { "fused classes" };
+        c.bench_function(&format!("label image of a 640x480 frame, {name}"), |b| {
+            b.iter(|| {
+                i = (i + 1) % rec.frames.len();
+                let (d, _, p) = &rec.frames[i];
+                labels_in_view(&map, segments, d, &rec.k, p).unwrap()
+            })
+        });
+    }
 }
 
 criterion_group! {

@@ -66,21 +66,23 @@ pub fn labels_in_view(
 }
 
 /// Image rows looked up by one task, which share its cache of voxel labels: a voxel
-/// spans a few pixels across and a few rows down.
-const BAND_ROWS: usize = 8;
+/// spans a few pixels across and a few rows down. 16 rows and 1024 entries took less
+/// time than 8 and 512 on 640x480 frames (the `map` bench): fewer voxels are met anew
+/// in the next band.
+const BAND_ROWS: usize = 16;
 
 /// Entries of a task's direct-mapped cache of voxel labels.
-const CACHED_VOXELS: usize = 512;
+const CACHED_VOXELS: usize = 1024;
 
-/// Lookups of one band of rows. They keep the last block they read, and the labels of
-/// voxels that did not depend on where in the voxel the point lay: neighbouring pixels
-/// mostly land in the same block, often in the same voxel.
+/// Lookups of one band of rows. They keep the last blocks they read, and what each voxel
+/// they met gives (`Answer`): neighbouring pixels mostly land in the same block, often
+/// in the same voxel.
 struct Lookup<'a> {
     map: &'a VoxelMap,
     segments: Option<SegmentClasses<'a>>,
     blocks: RecentBlocks<&'a Block>,
     elements: RecentBlocks<&'a [u32; BLOCK_VOXELS]>,
-    cache: Vec<([i64; 3], u8)>,
+    cache: Vec<([i64; 3], Answer)>,
 }
 
 /// The last few blocks looked up (a voxel's face neighbours reach into up to three
@@ -123,23 +125,85 @@ fn floor(x: f64) -> i64 {
     i - (x < i as f64) as i64
 }
 
-/// What `f` gives for the face neighbour of voxel `v` nearest to point `q` (voxel
-/// units) among those it gives something for; and whether the choice depended on `q`
-/// (more than one did).
-fn nearest_face_neighbour<T>(v: [i64; 3], q: [f64; 3], mut f: impl FnMut([i64; 3]) -> Option<T>) -> (Option<T>, bool) {
-    let mut best: Option<(f64, T)> = None;
-    let mut found = 0;
-    for o in FACES {
-        let n = [v[0] + o[0], v[1] + o[1], v[2] + o[2]];
-        if let Some(t) = f(n) {
-            found += 1;
-            let d2: f64 = (0..3).map(|a| (n[a] as f64 + 0.5 - q[a]).powi(2)).sum();
-            if best.as_ref().is_none_or(|(b, _)| d2 < *b) {
-                best = Some((d2, t));
+/// One rule's class for a voxel (its segment's, or its fused class): the voxel's own,
+/// or else that of the face neighbour nearest to the point among those that have one,
+/// which is all a point in the voxel needs to know.
+#[derive(Clone, Copy, Debug, Default)]
+struct Classes {
+    /// Bit f: face neighbour f (`FACES`) has a class; bit 7: the voxel's own is `class[0]`.
+    found: u8,
+    class: [u8; 6],
+}
+
+impl Classes {
+    const OWN: u8 = 1 << 7;
+
+    fn own(class: u8) -> Self {
+        Classes { found: Self::OWN, class: [class, 0, 0, 0, 0, 0] }
+    }
+
+    /// The face neighbours' classes (`of` each); one class for all when they agree.
+    fn of_faces(v: [i64; 3], mut of: impl FnMut([i64; 3]) -> Option<u8>) -> Self {
+        let mut c = Classes::default();
+        for (f, o) in FACES.iter().enumerate() {
+            if let Some(class) = of([v[0] + o[0], v[1] + o[1], v[2] + o[2]]) {
+                c.found |= 1 << f;
+                c.class[f] = class;
             }
         }
+        let mut present = (0..6).filter(|f| c.found & (1 << f) != 0).map(|f| c.class[f]);
+        match present.next() {
+            Some(first) if present.all(|x| x == first) => Classes::own(first),
+            _ => c,
+        }
     }
-    (best.map(|b| b.1), found > 1)
+
+    /// The class of every point in the voxel, where it does not depend on the point.
+    #[inline]
+    fn constant(&self) -> Option<u8> {
+        (self.found & Self::OWN != 0).then_some(self.class[0])
+    }
+
+    /// The class for point `q` (voxel units) in voxel `v`, if any: with several face
+    /// neighbours, the nearest one's (the first in `FACES` order on a tie).
+    #[inline]
+    fn at(&self, v: [i64; 3], q: [f64; 3]) -> Option<u8> {
+        if let Some(c) = self.constant() {
+            return Some(c);
+        }
+        if self.found == 0 {
+            return None;
+        }
+        let mut best: Option<(f64, u8)> = None;
+        for (f, o) in FACES.iter().enumerate() {
+            if self.found & (1 << f) != 0 {
+                let d2: f64 = (0..3).map(|a| ((v[a] + o[a]) as f64 + 0.5 - q[a]).powi(2)).sum();
+                if best.is_none_or(|(b, _)| d2 < b) {
+                    best = Some((d2, self.class[f]));
+                }
+            }
+        }
+        best.map(|b| b.1)
+    }
+}
+
+/// What a voxel gives the points that fall in it (see the module doc): the segment
+/// rule's class where it is not 0, else the fused one's, else 0. It holds all that
+/// depends on the map, so it is looked up once per voxel and cached whatever the point.
+#[derive(Clone, Copy, Debug, Default)]
+struct Answer {
+    segment: Classes,
+    fused: Classes,
+}
+
+impl Answer {
+    #[inline]
+    fn at(&self, v: [i64; 3], q: [f64; 3]) -> u8 {
+        match self.segment.at(v, q) {
+            Some(c) if c != 0 => c,
+            _ => self.fused.at(v, q).unwrap_or(0),
+        }
+    }
 }
 
 /// The cache entry of voxel `v`.
@@ -154,51 +218,41 @@ fn cache_slot(v: [i64; 3]) -> usize {
 impl<'a> Lookup<'a> {
     fn new(map: &'a VoxelMap, segments: Option<SegmentClasses<'a>>) -> Self {
         // No voxel lies at i64::MIN: every entry starts empty.
-        let cache = vec![([i64::MIN; 3], 0); CACHED_VOXELS];
+        let cache = vec![([i64::MIN; 3], Answer::default()); CACHED_VOXELS];
         Lookup { map, segments, blocks: RecentBlocks::default(), elements: RecentBlocks::default(), cache }
     }
 
     /// The label at point `q` in voxel units.
+    #[inline]
     fn label_at(&mut self, q: [f64; 3]) -> u8 {
         let v = q.map(floor);
         let slot = cache_slot(v);
-        if self.cache[slot].0 == v {
-            return self.cache[slot].1;
+        if self.cache[slot].0 != v {
+            self.cache[slot] = (v, self.answer(v));
         }
-        let (label, depends) = self.find(v, q);
-        if !depends {
-            self.cache[slot] = (v, label);
-        }
-        label
+        self.cache[slot].1.at(v, q)
     }
 
-    /// The label at point `q` in voxel `v`, and whether it depended on where in the voxel
-    /// `q` lies (a face neighbour chosen by its distance).
-    fn find(&mut self, v: [i64; 3], q: [f64; 3]) -> (u8, bool) {
-        let mut depends = false;
+    /// What voxel `v` gives. The segment rule takes the voxel's segment where it is an
+    /// element (its class, even 0, ends that rule), else the nearest element among its
+    /// face neighbours; the fused rule likewise with labelled voxels.
+    fn answer(&mut self, v: [i64; 3]) -> Answer {
+        let mut answer = Answer::default();
         if let Some(seg) = self.segments {
-            let element = match self.segment_of(v) {
-                Some(s) => Some(s),
-                None => {
-                    let (s, d) = nearest_face_neighbour(v, q, |n| self.segment_of(n));
-                    depends = d;
-                    s
-                }
+            let class = |s: u32| seg.classes.get(s as usize).copied().unwrap_or(0);
+            answer.segment = match self.segment_of(v) {
+                Some(s) => Classes::own(class(s)),
+                None => Classes::of_faces(v, |n| self.segment_of(n).map(class)),
             };
-            let class = element.and_then(|s| seg.classes.get(s as usize)).copied().unwrap_or(0);
-            if class != 0 {
-                return (class, depends);
+            if let Some(1..) = answer.segment.constant() {
+                return answer; // the fused rule is never reached
             }
         }
-        let class = match self.fused(v) {
-            Some(c) => Some(c),
-            None => {
-                let (c, d) = nearest_face_neighbour(v, q, |n| self.fused(n));
-                depends |= d;
-                c
-            }
+        answer.fused = match self.fused(v) {
+            Some(c) => Classes::own(c),
+            None => Classes::of_faces(v, |n| self.fused(n)),
         };
-        (class.unwrap_or(0), depends)
+        answer
     }
 
     /// The segment voxel `v` is an element of, if any.
@@ -333,6 +387,76 @@ mod tests {
         // Without classes the fused labels stand.
         let given = SegmentClasses { qpos: &m.qpos, classes: &[] };
         assert_eq!(labels_in_view(&m.map, Some(given), &r.depth, k, pose).unwrap(), fused);
+    }
+
+    /// The rules of the module doc, one pixel at a time with nothing cached.
+    fn plain_label(m: &Mapped, classes: Option<&[u8]>, q: [f64; 3]) -> u8 {
+        let v = q.map(|x| x.floor() as i64);
+        let nearest = |of: &dyn Fn([i64; 3]) -> Option<u8>| -> Option<u8> {
+            of(v).or_else(|| {
+                let mut near: Vec<(f64, u8)> = FACES
+                    .iter()
+                    .map(|f| [v[0] + f[0], v[1] + f[1], v[2] + f[2]])
+                    .filter_map(|n| of(n).map(|c| ((0..3).map(|a| (n[a] as f64 + 0.5 - q[a]).powi(2)).sum(), c)))
+                    .collect();
+                near.sort_by(|a, b| a.0.total_cmp(&b.0)); // stable: the first face on a tie
+                near.first().map(|n| n.1)
+            })
+        };
+        if let Some(classes) = classes {
+            let class = |v| m.qpos.segment_of(&v).map(|s| classes.get(s as usize).copied().unwrap_or(0));
+            if let Some(c @ 1..) = nearest(&class) {
+                return c;
+            }
+        }
+        let fused = |v| {
+            let (key, i) = VoxelMap::locate(v);
+            m.map.block(&key)?.labels.as_ref()?.class_of(i)
+        };
+        nearest(&fused).unwrap_or(0)
+    }
+
+    #[test]
+    fn labels_equal_the_rules_applied_pixel_by_pixel_on_noisy_depth() {
+        let m = mapped();
+        let ids = m.qpos.segment_ids();
+        // Every third segment has no class, so that its pixels fall back to fused labels.
+        let classes: Vec<u8> =
+            (0..=*ids.iter().max().unwrap()).map(|id| if id % 3 == 0 { 0 } else { 1 + (id % 40) as u8 }).collect();
+        let size = m.map.config().voxel_size as f64;
+        let (mut compared, mut between) = (0, 0);
+        for (f, pose) in m.poses.iter().enumerate().skip(1).step_by(6) {
+            let r = render::render(&m.scene, &m.k, pose);
+            let mm = crate::synthetic::sensor::apply(
+                crate::synthetic::sensor::DepthSensor::Kinect,
+                &r.depth,
+                &r.incidence,
+                80,
+                7,
+                f as u64,
+            )
+            .unwrap();
+            let depth: Vec<f32> = mm.iter().map(|&d| d as f32 / 1000.0).collect();
+            for given in [None, Some(&classes[..])] {
+                let segments = given.map(|classes| SegmentClasses { qpos: &m.qpos, classes });
+                let labels = labels_in_view(&m.map, segments, &depth, &m.k, pose).unwrap();
+                for (i, &d) in depth.iter().enumerate() {
+                    if !m.map.config().valid_depth(d) {
+                        assert_eq!(labels[i], 0);
+                        continue;
+                    }
+                    let (u, v, d) = ((i % 80) as f64, (i / 80) as f64, d as f64);
+                    let p = pose * nalgebra::Point3::new((u - m.k.cx) / m.k.fx * d, (v - m.k.cy) / m.k.fy * d, d);
+                    let q = [p.x / size, p.y / size, p.z / size];
+                    assert_eq!(labels[i], plain_label(&m, given, q), "frame {f}, pixel {i}");
+                    compared += 1;
+                    let at = q.map(|x| x.floor() as i64);
+                    between += (given.is_some() && m.qpos.segment_of(&at).is_none()) as usize;
+                }
+            }
+        }
+        // Measured: 66,338 pixels, 13,932 of them (with segments) in voxels that are no element.
+        assert!(compared > 50_000 && between > 5_000, "{compared} pixels, {between} off the elements");
     }
 
     #[test]
