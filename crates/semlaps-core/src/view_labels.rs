@@ -130,7 +130,8 @@ fn floor(x: f64) -> i64 {
 /// which is all a point in the voxel needs to know.
 #[derive(Clone, Copy, Debug, Default)]
 struct Classes {
-    /// Bit f: face neighbour f (`FACES`) has a class; bit 7: the voxel's own is `class[0]`.
+    /// Bit f: face neighbour f (`FACES`) has a class. Bit 7: every point gets `class[0]`,
+    /// the voxel's own class or the one class all its neighbours that have one agree on.
     found: u8,
     class: [u8; 6],
 }
@@ -138,6 +139,7 @@ struct Classes {
 impl Classes {
     const OWN: u8 = 1 << 7;
 
+    /// The same class for every point.
     fn own(class: u8) -> Self {
         Classes { found: Self::OWN, class: [class, 0, 0, 0, 0, 0] }
     }
