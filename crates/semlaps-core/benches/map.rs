@@ -142,6 +142,23 @@ fn bench_map(c: &mut Criterion) {
             total
         })
     });
+    // What incremental QPOS reads on a key-frame: the blocks a frame changed and those
+    // across their faces, block by block.
+    c.bench_function("block surfaces of one frame's changed blocks and their face ring", |b| {
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for n in 0..iters as usize {
+                let (d, col, p) = &rec.frames[n % rec.frames.len()];
+                let before = map.revision();
+                map.integrate(d, Some(col), &rec.k, p).unwrap();
+                let t = Instant::now();
+                let blocks = map.changed_blocks_and_neighbours(before);
+                std::hint::black_box(map.block_surfaces_in(2.0, &blocks));
+                total += t.elapsed();
+            }
+            total
+        })
+    });
     c.bench_function("mesh of the room", |b| b.iter(|| map.mesh(1.0)));
 
     // Label images as the pipeline reads them on every frame: the map fused and segmented

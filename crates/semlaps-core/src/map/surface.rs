@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{face_neighbour, voxel_index, Block, VoxelMap, BLOCK_SIDE};
+use super::{face_neighbour, Block, VoxelMap, BLOCK_SIDE};
 
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
@@ -98,14 +98,15 @@ impl VoxelMap {
                 if block.weight[i] < min_weight {
                     continue;
                 }
-                let (x, y, z) = (i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE));
+                let local = [i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE)];
                 let t = block.tsdf[i];
-                let nb = Self::neighbours(block, &faces, [x, y, z], min_weight);
+                let nb = Self::neighbours(block, &faces, i, local, min_weight);
                 if !at_crossing(&nb, t) {
                     continue;
                 }
                 if let Some(n) = gradient(&nb, t) {
-                    let v = [key[0] as i64 * s + x as i64, key[1] as i64 * s + y as i64, key[2] as i64 * s + z as i64];
+                    let [x, y, z] = local.map(|c| c as i64);
+                    let v = [key[0] as i64 * s + x, key[1] as i64 * s + y, key[2] as i64 * s + z];
                     f(i, v, n);
                 }
             }
@@ -153,31 +154,51 @@ impl VoxelMap {
         })
     }
 
-    /// TSDF values of the six face neighbours of voxel `local` of `block`, ordered -x, +x,
-    /// -y, +y, -z, +z; None where unobserved. `faces` are the blocks across the block's
-    /// faces, in the same order.
-    fn neighbours(block: &Block, faces: &[Option<&Block>; 6], local: [usize; 3], min_weight: f32) -> [Option<f32>; 6] {
-        let mut out = [None; 6];
+    /// TSDF values of the six face neighbours of voxel `i` (at `local`) of `block`,
+    /// ordered -x, +x, -y, +y, -z, +z, with a bit set in `seen` for each observed one.
+    /// `faces` are the blocks across the block's faces, in the same order.
+    #[inline]
+    fn neighbours(
+        block: &Block,
+        faces: &[Option<&Block>; 6],
+        i: usize,
+        local: [usize; 3],
+        min_weight: f32,
+    ) -> Neighbours {
+        const S: usize = BLOCK_SIDE;
+        // Per face: the index step within the block, and whether the voxel lies on that
+        // face (then the neighbour is the mirrored voxel of the block across it).
+        const STEP: [usize; 3] = [1, S, S * S];
+        let mut nb = Neighbours { tsdf: [0.0; 6], seen: 0 };
         for axis in 0..3 {
-            for (j, step) in [-1i64, 1].into_iter().enumerate() {
-                let l = local[axis] as i64 + step;
-                let mut q = local;
-                q[axis] = l.rem_euclid(BLOCK_SIDE as i64) as usize;
-                let i = voxel_index(q[0], q[1], q[2]);
-                let (t, w) = if (0..BLOCK_SIDE as i64).contains(&l) {
-                    (block.tsdf[i], block.weight[i])
-                } else {
-                    match faces[2 * axis + j] {
-                        Some(b) => (b.tsdf[i], b.weight[i]),
-                        None => continue,
+            let (c, step) = (local[axis], STEP[axis]);
+            let wrap = (S - 1) * step;
+            // -axis, then +axis.
+            let sides = [(c == 0, i.wrapping_sub(step), i + wrap), (c == S - 1, i + step, i.wrapping_sub(wrap))];
+            for (j, (across, inside, mirrored)) in sides.into_iter().enumerate() {
+                let (b, k) = if across { (faces[2 * axis + j], mirrored) } else { (Some(block), inside) };
+                if let Some(b) = b {
+                    if b.weight[k] >= min_weight {
+                        nb.tsdf[2 * axis + j] = b.tsdf[k];
+                        nb.seen |= 1 << (2 * axis + j);
                     }
-                };
-                if w >= min_weight {
-                    out[2 * axis + j] = Some(t);
                 }
             }
         }
-        out
+        nb
+    }
+}
+
+/// The six face neighbours of a voxel: TSDF values (-x, +x, -y, +y, -z, +z) and a bit
+/// per observed one.
+struct Neighbours {
+    tsdf: [f32; 6],
+    seen: u8,
+}
+
+impl Neighbours {
+    fn get(&self, face: usize) -> Option<f32> {
+        (self.seen & (1 << face) != 0).then_some(self.tsdf[face])
     }
 }
 
@@ -202,16 +223,18 @@ fn gather<T: Default + Send>(order: &[usize], scan: impl Fn(usize, &mut T) + Syn
 }
 
 /// Whether a face neighbour has the other sign and is no closer to zero than `t`.
-fn at_crossing(nb: &[Option<f32>; 6], t: f32) -> bool {
-    nb.iter().flatten().any(|&tn| (tn < 0.0) != (t < 0.0) && t.abs() <= tn.abs())
+#[inline]
+fn at_crossing(nb: &Neighbours, t: f32) -> bool {
+    (0..6).any(|f| nb.seen & (1 << f) != 0 && (nb.tsdf[f] < 0.0) != (t < 0.0) && t.abs() <= nb.tsdf[f].abs())
 }
 
 /// Normalised TSDF gradient from the neighbours: central differences where both are
 /// observed, one-sided where only one is.
-fn gradient(nb: &[Option<f32>; 6], t: f32) -> Option<[f32; 3]> {
+#[inline]
+fn gradient(nb: &Neighbours, t: f32) -> Option<[f32; 3]> {
     let mut g = [0.0f32; 3];
     for (axis, gi) in g.iter_mut().enumerate() {
-        *gi = match (nb[2 * axis], nb[2 * axis + 1]) {
+        *gi = match (nb.get(2 * axis), nb.get(2 * axis + 1)) {
             (Some(a), Some(b)) => (b - a) / 2.0,
             (Some(a), None) => t - a,
             (None, Some(b)) => b - t,
