@@ -142,8 +142,8 @@ fn bench_map(c: &mut Criterion) {
             total
         })
     });
-    // What incremental QPOS reads on a key-frame: the blocks a frame changed and those
-    // across their faces, block by block.
+    // What incremental QPOS reads on a key-frame: the blocks a frame changed and the
+    // voxels across their faces, block by block.
     c.bench_function("block surfaces of one frame's changed blocks and their face ring", |b| {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;
@@ -152,8 +152,8 @@ fn bench_map(c: &mut Criterion) {
                 let before = map.revision();
                 map.integrate(d, Some(col), &rec.k, p).unwrap();
                 let t = Instant::now();
-                let blocks = map.changed_blocks_and_neighbours(before);
-                std::hint::black_box(map.block_surfaces_in(2.0, &blocks));
+                let region = map.changed_region(before);
+                std::hint::black_box(map.block_surfaces_in_region(2.0, &region));
                 total += t.elapsed();
             }
             total

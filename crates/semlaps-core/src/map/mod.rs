@@ -28,6 +28,7 @@ pub use integrate::Update;
 pub(crate) use mesh::argmax;
 pub use scores::{class_planes_to_pixels, upsampled_labels, Scores};
 pub use surface::{BlockSurface, Surface, SurfacePoint};
+
 pub use transfer::Transfer;
 
 use crate::{Error, Result};
@@ -262,6 +263,30 @@ pub(crate) fn nearest_pixel(coord: f32, size: usize) -> Option<usize> {
     (t >= 0.0 && t < size as f32).then_some(t as i32 as usize)
 }
 
+/// One bit per voxel of a block (bit i of word i / 64 for voxel index i).
+pub type VoxelMask = [u64; BLOCK_VOXELS / 64];
+
+/// Every voxel of a block.
+pub const ALL_VOXELS: VoxelMask = [u64::MAX; BLOCK_VOXELS / 64];
+
+/// The voxels on each face of a block, in `face_neighbour` order (-x, +x, -y, +y, -z, +z).
+static FACE_LAYERS: [VoxelMask; 6] = {
+    let mut t = [[0u64; BLOCK_VOXELS / 64]; 6];
+    let mut i = 0;
+    while i < BLOCK_VOXELS {
+        let c = [i % BLOCK_SIDE, (i / BLOCK_SIDE) % BLOCK_SIDE, i / (BLOCK_SIDE * BLOCK_SIDE)];
+        let mut face = 0;
+        while face < 6 {
+            if c[face / 2] == if face % 2 == 0 { 0 } else { BLOCK_SIDE - 1 } {
+                t[face][i / 64] |= 1 << (i % 64);
+            }
+            face += 1;
+        }
+        i += 1;
+    }
+    t
+};
+
 /// The block across face `face` of block `key`, faces ordered -x, +x, -y, +y, -z, +z.
 #[inline]
 pub(crate) fn face_neighbour(mut key: BlockKey, face: usize) -> BlockKey {
@@ -358,6 +383,34 @@ impl VoxelMap {
         let mut keys: Vec<BlockKey> = (0..self.blocks.len()).filter(|&i| taken[i]).map(|i| self.keys[i]).collect();
         keys.sort_unstable();
         keys
+    }
+
+    /// What a change after `revision` may have done to the surface, block by block (by
+    /// key): the changed blocks in full, and of each allocated block across a face of a
+    /// change, the layer of voxels on that face. Nothing else of such a block can have
+    /// changed: the surface test and the normals read only a voxel's six face neighbours.
+    pub fn changed_region(&self, revision: u64) -> Vec<(BlockKey, VoxelMask)> {
+        let mut region: Vec<Option<VoxelMask>> = vec![None; self.blocks.len()];
+        for (i, &changed) in self.revisions.iter().enumerate() {
+            if changed <= revision {
+                continue;
+            }
+            region[i] = Some(ALL_VOXELS);
+            let k = self.keys[i];
+            for face in 0..6 {
+                if let Some(&j) = self.index.get(&face_neighbour(k, face)) {
+                    // Block i lies across the opposite face of block j.
+                    let mask = region[j as usize].get_or_insert([0; BLOCK_VOXELS / 64]);
+                    for (m, layer) in mask.iter_mut().zip(&FACE_LAYERS[face ^ 1]) {
+                        *m |= layer;
+                    }
+                }
+            }
+        }
+        let mut out: Vec<(BlockKey, VoxelMask)> =
+            region.into_iter().enumerate().filter_map(|(i, m)| m.map(|m| (self.keys[i], m))).collect();
+        out.sort_unstable_by_key(|e| e.0);
+        out
     }
 
     /// Block key and voxel index of global voxel `v`.

@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{face_neighbour, Block, VoxelMap, BLOCK_SIDE};
+use super::{face_neighbour, Block, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE};
 
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
@@ -68,13 +68,30 @@ impl VoxelMap {
     /// incremental over-segmentation reads: its elements live per block too, so nothing is
     /// flattened and sorted back into blocks.
     pub fn block_surfaces_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Vec<BlockSurface> {
-        self.allocated_in_key_order(blocks)
-            .par_iter()
-            .map(|&bi| {
+        let order = self.allocated_in_key_order(blocks);
+        self.block_surfaces_of(min_weight, order.iter().map(|&bi| (bi, &ALL_VOXELS)).collect())
+    }
+
+    /// `block_surfaces_in` over a region, e.g. `changed_region`: the surface voxels among
+    /// the voxels each block's mask selects (blocks in key order, each once).
+    pub fn block_surfaces_in_region(
+        &self,
+        min_weight: f32,
+        region: &[(super::BlockKey, VoxelMask)],
+    ) -> Vec<BlockSurface> {
+        let blocks = region.iter().filter_map(|(k, m)| self.index.get(k).map(|&i| (i as usize, m))).collect();
+        self.block_surfaces_of(min_weight, blocks)
+    }
+
+    fn block_surfaces_of(&self, min_weight: f32, blocks: Vec<(usize, &VoxelMask)>) -> Vec<BlockSurface> {
+        blocks
+            .into_par_iter()
+            .map(|(bi, mask)| {
                 // The candidates bound the count: one allocation per block.
-                let bound = self.blocks[bi].near_surface.iter().map(|w| w.count_ones() as usize).sum();
+                let near = &self.blocks[bi].near_surface;
+                let bound = near.iter().zip(mask).map(|(w, m)| (w & m).count_ones() as usize).sum();
                 let mut points = Vec::with_capacity(bound);
-                self.scan_block(bi, min_weight, |i, v, n| {
+                self.scan_block(bi, min_weight, mask, |i, v, n| {
                     points.push(SurfacePoint { index: i as u16, center: self.voxel_center(v), normal: n })
                 });
                 (self.keys[bi], points)
@@ -82,16 +99,16 @@ impl VoxelMap {
             .collect()
     }
 
-    /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi`, in
-    /// voxel index order.
-    fn scan_block(&self, bi: usize, min_weight: f32, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
+    /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi` among
+    /// those `mask` selects, in voxel index order.
+    fn scan_block(&self, bi: usize, min_weight: f32, mask: &VoxelMask, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
         let (key, block) = (self.keys[bi], &self.blocks[bi]);
         let faces: [Option<&Block>; 6] = std::array::from_fn(|f| self.block(&face_neighbour(key, f)));
         let s = BLOCK_SIDE as i64;
         // The candidates (observed, near zero) from the block's mask, which integration
         // keeps: reading the whole distance field was a third of the scan.
-        for (run, &word) in block.near_surface.iter().enumerate() {
-            let mut bits = word;
+        for (run, (&word, &selected)) in block.near_surface.iter().zip(mask).enumerate() {
+            let mut bits = word & selected;
             while bits != 0 {
                 let i = run * 64 + bits.trailing_zeros() as usize;
                 bits &= bits - 1;
@@ -118,7 +135,7 @@ impl VoxelMap {
         let classes = self.config.num_classes;
         let scan = |bi: usize, out: &mut Surface| {
             let block = &self.blocks[bi];
-            self.scan_block(bi, min_weight, |i, v, n| {
+            self.scan_block(bi, min_weight, &ALL_VOXELS, |i, v, n| {
                 let t = block.tsdf[i];
                 let c = block.color[i];
                 out.voxels.push(v);
@@ -305,6 +322,38 @@ mod tests {
             }
         }
         assert!(kept > 100 && needed > 0, "{kept} blocks kept, {needed} needed the ring");
+    }
+
+    #[test]
+    fn the_changed_region_holds_every_surface_voxel_a_change_can_move() {
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        use std::collections::HashMap;
+        let scene = Scene::generate(5, &SceneConfig::default());
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        let (mut outside, mut inside) = (0, 0);
+        for pose in trajectory::walk(&scene, 60, &Default::default()).iter().step_by(6) {
+            let all = map.keys.clone();
+            let before: HashMap<_, _> = map.block_surfaces_in(0.0, &all).into_iter().collect();
+            let revision = map.revision();
+            let r = render::render(&scene, &k, pose);
+            map.integrate(&r.depth, None, &k, pose).unwrap();
+            let region: HashMap<_, _> = map.changed_region(revision).into_iter().collect();
+            assert_eq!(region.keys().count(), map.changed_blocks_and_neighbours(revision).len());
+            for (key, mask) in &region {
+                let selected = |p: &SurfacePoint| mask[p.index as usize / 64] & (1 << (p.index % 64)) != 0;
+                let now = map.block_surfaces_in(0.0, &[*key]).pop().unwrap().1;
+                let old = before.get(key).cloned().unwrap_or_default();
+                // Outside the mask nothing changed; the region read gives the rest.
+                let kept = |ps: &[SurfacePoint]| ps.iter().filter(|p| !selected(p)).copied().collect::<Vec<_>>();
+                assert_eq!(kept(&now), kept(&old), "block {key:?}");
+                outside += kept(&now).len();
+                let read = map.block_surfaces_in_region(0.0, &[(*key, *mask)]).pop().unwrap().1;
+                assert_eq!(read, now.iter().filter(|p| selected(p)).copied().collect::<Vec<_>>());
+                inside += read.len();
+            }
+        }
+        assert!(outside > 1000 && inside > 1000, "{outside} surface voxels outside the region, {inside} in it");
     }
 
     #[test]

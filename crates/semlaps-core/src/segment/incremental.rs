@@ -26,7 +26,10 @@ use rustc_hash::FxHashMap;
 use super::graph::Graph;
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
-use crate::map::{prefetch_lines, BlockSurface, FuseUpdate, Fusion, SurfacePoint, VoxelMap, BLOCK_SIDE, BLOCK_VOXELS};
+use crate::map::{
+    prefetch_lines, BlockSurface, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE,
+    BLOCK_VOXELS,
+};
 use crate::{Error, Result};
 
 type Voxel = [i64; 3];
@@ -139,11 +142,12 @@ impl BlockElements {
         VoxelMap::voxel_at(self.key, local as usize)
     }
 
-    /// Brings the block's elements up to `list`, all of its surface voxels now, in voxel
-    /// order: elements not listed left the surface, those whose normal turned take the new
-    /// one (and a new centre, if it moved). Returns what that does to the sums of each
-    /// segment involved, and the listed voxels that are not elements yet.
-    fn apply_surface(&mut self, list: &[SurfacePoint]) -> (Vec<SegmentDelta>, Vec<SurfacePoint>) {
+    /// Brings the block's elements in `region` up to `list`, all of its surface voxels
+    /// there now, in voxel order: elements there not listed left the surface, those whose
+    /// normal turned take the new one (and a new centre, if it moved). Returns what that
+    /// does to the sums of each segment involved, and the listed voxels that are not
+    /// elements yet.
+    fn apply_surface(&mut self, list: &[SurfacePoint], region: &VoxelMask) -> (Vec<SegmentDelta>, Vec<SurfacePoint>) {
         // The reads below, in voxel order, are scattered over the block's elements (kept
         // in insertion order): all of them are requested first.
         prefetch_lines(&self.slot);
@@ -186,11 +190,12 @@ impl BlockElements {
             }
             (e.pos, e.normal) = (*c, *n);
         }
-        // Elements no longer listed left the surface.
+        // Elements of the region no longer listed left the surface.
         let mut k = 0;
         while k < self.items.len() {
             let e = self.items[k];
-            if listed[e.local as usize / 64] & (1 << (e.local % 64)) == 0 {
+            let (word, bit) = (e.local as usize / 64, 1 << (e.local % 64));
+            if listed[word] & bit == 0 && region[word] & bit != 0 {
                 delta(&mut deltas, e.segment).removed.add(&e.pos(), &e.normal());
                 self.remove(e.local); // the last element takes its place
             } else {
@@ -287,10 +292,12 @@ impl Touched {
 }
 
 /// The part of a map that `IncrementalQpos::update_from_map` reads: the surface (centres
-/// and normals) of the blocks changed after a revision, and of the blocks around them,
-/// whose normals and crossings a change reaches.
+/// and normals) of the blocks changed after a revision, and of the voxels across their
+/// faces, whose normals and crossings a change reaches (`VoxelMap::changed_region`).
 pub struct MapSurface {
     blocks: Vec<BlockSurface>,
+    /// Per block, the voxels read: elements outside it stay as they are.
+    regions: Vec<VoxelMask>,
 }
 
 impl MapSurface {
@@ -300,10 +307,11 @@ impl MapSurface {
         if !(min_weight.is_finite() && min_weight >= 0.0) {
             return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
         }
-        let blocks = map.changed_blocks_and_neighbours(since);
+        let region = map.changed_region(since);
         // Every block listed is allocated in the map, so each comes back, and the map's
         // surface is valid input (finite, in voxel order, each voxel once).
-        Ok(MapSurface { blocks: map.block_surfaces_in(min_weight, &blocks) })
+        let blocks = map.block_surfaces_in_region(min_weight, &region);
+        Ok(MapSurface { blocks, regions: region.into_iter().map(|r| r.1).collect() })
     }
 }
 
@@ -698,7 +706,7 @@ impl IncrementalQpos {
     /// not needed, so it may change meanwhile (e.g. take a key-frame's labels, which the
     /// segments do not depend on).
     pub fn update_from_surface(&mut self, surface: &MapSurface) -> Result<SegmentChanges> {
-        self.apply(&surface.blocks)
+        self.apply(&surface.blocks, &surface.regions)
     }
 
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
@@ -746,12 +754,13 @@ impl IncrementalQpos {
                 )));
             }
         }
-        self.apply(&incoming)
+        self.apply(&incoming, &vec![ALL_VOXELS; incoming.len()])
     }
 
     /// `update` with its input checked and by block: every changed block (ascending keys,
-    /// each once) with all of its surface voxels now, in voxel order.
-    fn apply(&mut self, incoming: &[BlockSurface]) -> Result<SegmentChanges> {
+    /// each once) with all of its surface voxels now among those its `regions` mask
+    /// selects, in voxel order.
+    fn apply(&mut self, incoming: &[BlockSurface], regions: &[VoxelMask]) -> Result<SegmentChanges> {
         // Statistics of every segment as it was before this update first touched it.
         let mut before = Touched::default();
         let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
@@ -783,7 +792,7 @@ impl IncrementalQpos {
         let results: Vec<(u32, Vec<SegmentDelta>, Vec<SurfacePoint>)> = work
             .into_par_iter()
             .map(|(b, p, blk)| {
-                let (deltas, new) = blk.apply_surface(&incoming[p].1);
+                let (deltas, new) = blk.apply_surface(&incoming[p].1, &regions[p]);
                 (b, deltas, new)
             })
             .collect();
@@ -1097,6 +1106,32 @@ mod tests {
         let err = qb.update_from_map_and_fuse(&mut map_b, since, 1.0, &fusion).unwrap_err();
         assert!(err.to_string().contains("classes"), "{err}");
         assert_eq!((map_b.revision(), qb.updates()), (revision, updates));
+    }
+
+    #[test]
+    fn following_the_changed_region_equals_updating_with_the_whole_ring() {
+        // update_from_map reads only the face layers of the blocks around a change; the
+        // same updates with every surface voxel of those blocks give the same segments.
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        let scene = Scene::generate(5, &SceneConfig::default());
+        let k = crate::camera::Intrinsics::scannet_like(80, 60);
+        let cfg = QposConfig { expected_size: 20.0, ..Default::default() };
+        let mut map = VoxelMap::new(crate::map::MapConfig::default()).unwrap();
+        let (mut region, mut whole) =
+            (IncrementalQpos::new(cfg.clone(), 9.0).unwrap(), IncrementalQpos::new(cfg, 9.0).unwrap());
+        let (mut since, mut partial) = (0, 0);
+        for pose in trajectory::walk(&scene, 60, &Default::default()).iter().step_by(3) {
+            let r = render::render(&scene, &k, pose);
+            map.integrate(&r.depth, None, &k, pose).unwrap();
+            let ring = map.changed_blocks_and_neighbours(since);
+            partial += map.changed_region(since).iter().filter(|(_, m)| *m != ALL_VOXELS).count();
+            let s = map.surface_in(1.0, &ring);
+            let want = whole.update(&ring, &s.voxels, &s.centers, &s.normals).unwrap();
+            assert_eq!(region.update_from_map(&map, since, 1.0).unwrap(), want);
+            since = map.revision();
+        }
+        assert!(partial > 100 && region.segment_count() > 20, "{partial} blocks read in part");
+        assert_eq!(region.assignments(true), whole.assignments(true));
     }
 
     fn plane(xs: std::ops::Range<i64>) -> (Vec<Voxel>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
