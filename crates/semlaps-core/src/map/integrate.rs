@@ -92,7 +92,7 @@ impl DepthFrame<'_> {
         let mut any = false;
         let (w_f, h_f) = (w as f32, h as f32);
         // All voxels projected first (rows of eight in one branch-free pass, which
-        // vectorises), their depth pixels prefetched, then the updates: the depth
+        // vectorises), their depth and colour pixels prefetched, then the updates: those
         // reads are scattered over the image, and requested together they overlap.
         let mut cam_z = [0f32; BLOCK_VOXELS];
         let mut pix = [u32::MAX; BLOCK_VOXELS];
@@ -116,6 +116,9 @@ impl DepthFrame<'_> {
         for &p in &pix {
             if p != u32::MAX {
                 prefetch(&depth[p as usize]);
+                if let Some(col) = color {
+                    prefetch(&col[3 * p as usize]);
+                }
             }
         }
         for vi in 0..BLOCK_VOXELS {
