@@ -9,24 +9,25 @@ use std::time::{Duration, Instant};
 use criterion::{criterion_group, criterion_main, Criterion};
 use semlaps_core::camera::Intrinsics;
 use semlaps_core::map::{MapConfig, VoxelMap};
-use semlaps_core::segment::incremental::IncrementalQpos;
+use semlaps_core::segment::incremental::{IncrementalQpos, MapSurface};
 use semlaps_core::segment::{felzenszwalb, qpos, Graph, MergeRule, QposConfig};
 use semlaps_core::synthetic::{gt_mesh, render, sensor, trajectory, RoomKind, Scene, SceneConfig};
 
 type Update = (Vec<[i32; 3]>, Vec<[i64; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>);
 
-/// The QPOS inputs of every key-frame of a walk, and the time the pipeline's call
-/// (`update_from_map`: the surface of the changed blocks read from the map, then the
-/// update) took on each, in sequence: between two key-frames the map integrates the
-/// frames in between, which leaves QPOS's memory out of the caches.
-fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<f64>) {
+/// The QPOS inputs of every key-frame of a walk (as lists for `update`, and as the
+/// pipeline reads them from the map), and the time the pipeline's call (`update_from_map`:
+/// the changed region's surface read from the map, then the update) took on each, in
+/// sequence: between two key-frames the map integrates the frames in between, which
+/// leaves QPOS's memory out of the caches.
+fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSurface>, Vec<f64>) {
     let scene = Scene::generate(7, &SceneConfig::default());
     let k = Intrinsics::scannet_like(320, 240);
     let poses = trajectory::walk(&scene, frames, &Default::default());
     let mut map = VoxelMap::new(MapConfig::default()).unwrap();
     let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
     let mut since = 0;
-    let (mut out, mut ms) = (Vec::new(), Vec::new());
+    let (mut out, mut surfaces, mut ms) = (Vec::new(), Vec::new(), Vec::new());
     for (i, pose) in poses.iter().enumerate() {
         let r = render::render(&scene, &k, pose);
         let mm = sensor::apply(sensor::DepthSensor::Kinect, &r.depth, &r.incidence, 320, 1, i as u64).unwrap();
@@ -35,6 +36,7 @@ fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<f64>)
         if i % key_every == 0 {
             let blocks = map.changed_blocks_and_neighbours(since);
             let s = map.surface_in(2.0, &blocks);
+            surfaces.push(MapSurface::read(&map, since, 2.0).unwrap());
             let t = Instant::now();
             q.update_from_map(&map, since, 2.0).unwrap();
             ms.push(t.elapsed().as_secs_f64() * 1e3);
@@ -42,11 +44,11 @@ fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<f64>)
             out.push((blocks, s.voxels, s.centers, s.normals));
         }
     }
-    (out, ms)
+    (out, surfaces, ms)
 }
 
 fn bench_incremental(c: &mut Criterion) {
-    let (updates, mut in_sequence) = key_frame_updates(300, 10);
+    let (updates, surfaces, mut in_sequence) = key_frame_updates(300, 10);
     // Replay the first half, then time each later key-frame from the state just before it.
     let half = updates.len() / 2;
     let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
@@ -68,6 +70,21 @@ fn bench_incremental(c: &mut Criterion) {
         q.segment_count(),
         later[later.len() / 2]
     );
+    // As the pipeline updates: from the surface of the changed region, read beforehand.
+    c.bench_function("incremental qpos per key-frame from the map's surface (320x240, key every 10)", |b| {
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for n in 0..iters as usize {
+                let k = n % states.len();
+                let mut s = states[k].clone();
+                let t = Instant::now();
+                std::hint::black_box(s.update_from_surface(&surfaces[half + k]).unwrap());
+                total += t.elapsed();
+            }
+            total
+        })
+    });
+    // Through `update` (whole blocks as lists, checked on the way in).
     c.bench_function("incremental qpos per key-frame (320x240, key every 10)", |b| {
         b.iter_custom(|iters| {
             let mut total = Duration::ZERO;
