@@ -74,6 +74,20 @@ fn fusion_in_sequence(rec: &Recorded, probs: &[f32], (width, height): (usize, us
     (ms[ms.len() / 2], voxels[voxels.len() / 2])
 }
 
+/// The time `f(map, revision before)` takes after each of `iters` frames integrated in turn.
+fn after_each_frame<T>(map: &mut VoxelMap, rec: &Recorded, iters: u64, f: impl Fn(&VoxelMap, u64) -> T) -> Duration {
+    let mut total = Duration::ZERO;
+    for n in 0..iters as usize {
+        let (d, col, p) = &rec.frames[n % rec.frames.len()];
+        let before = map.revision();
+        map.integrate(d, Some(col), &rec.k, p).unwrap();
+        let t = Instant::now();
+        std::hint::black_box(f(map, before));
+        total += t.elapsed();
+    }
+    total
+}
+
 fn bench_map(c: &mut Criterion) {
     // This thread works in the pool, as Python's does from 2 threads up: no figure
     // holds a hand-off to a pool thread (about 0.1 ms per wake-up on our 2-core VM).
@@ -129,34 +143,15 @@ fn bench_map(c: &mut Criterion) {
         );
     }
     c.bench_function("surface changed by one frame", |b| {
-        b.iter_custom(|iters| {
-            let mut total = Duration::ZERO;
-            for n in 0..iters as usize {
-                let (d, col, p) = &rec.frames[n % rec.frames.len()];
-                let before = map.revision();
-                map.integrate(d, Some(col), &rec.k, p).unwrap();
-                let t = Instant::now();
-                std::hint::black_box(map.surface(1.0, before));
-                total += t.elapsed();
-            }
-            total
-        })
+        b.iter_custom(|iters| after_each_frame(&mut map, &rec, iters, |map, before| map.surface(1.0, before)))
     });
     // What incremental QPOS reads on a key-frame: the blocks a frame changed and the
     // voxels across their faces, block by block.
     c.bench_function("block surfaces of one frame's changed blocks and their face ring", |b| {
         b.iter_custom(|iters| {
-            let mut total = Duration::ZERO;
-            for n in 0..iters as usize {
-                let (d, col, p) = &rec.frames[n % rec.frames.len()];
-                let before = map.revision();
-                map.integrate(d, Some(col), &rec.k, p).unwrap();
-                let t = Instant::now();
-                let region = map.changed_region(before);
-                std::hint::black_box(map.block_surfaces_in_region(2.0, &region));
-                total += t.elapsed();
-            }
-            total
+            after_each_frame(&mut map, &rec, iters, |map, before| {
+                map.block_surfaces_in_region(2.0, &map.changed_region(before))
+            })
         })
     });
     c.bench_function("mesh of the room", |b| b.iter(|| map.mesh(1.0)));

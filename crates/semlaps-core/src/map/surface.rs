@@ -297,13 +297,13 @@ mod tests {
     }
 
     #[test]
-    fn only_blocks_across_a_face_of_a_change_change_their_surface() {
+    fn a_change_moves_the_surface_only_in_its_changed_region() {
         use crate::synthetic::{render, trajectory, Scene, SceneConfig};
         use std::collections::{HashMap, HashSet};
         let scene = Scene::generate(5, &SceneConfig::default());
         let k = Intrinsics::scannet_like(80, 60);
         let mut map = VoxelMap::new(MapConfig::default()).unwrap();
-        let (mut kept, mut needed) = (0, 0);
+        let (mut kept, mut needed, mut outside, mut inside) = (0, 0, 0, 0);
         for pose in trajectory::walk(&scene, 60, &Default::default()).iter().step_by(6) {
             let all = map.keys.clone();
             let before: HashMap<_, _> = map.block_surfaces_in(0.0, &all).into_iter().collect();
@@ -311,48 +311,30 @@ mod tests {
             let r = render::render(&scene, &k, pose);
             map.integrate(&r.depth, None, &k, pose).unwrap();
             let changed: HashSet<_> = map.changed_blocks(revision).into_iter().collect();
+            let region: HashMap<_, _> = map.changed_region(revision).into_iter().collect();
             let ring: HashSet<_> = map.changed_blocks_and_neighbours(revision).into_iter().collect();
-            for (key, points) in map.block_surfaces_in(0.0, &all) {
-                if !ring.contains(&key) {
-                    assert_eq!(points, before[&key], "block {key:?} changed outside the ring");
+            assert_eq!(region.keys().copied().collect::<HashSet<_>>(), ring);
+            for (key, now) in map.block_surfaces_in(0.0, &all) {
+                let old = before.get(&key).cloned().unwrap_or_default();
+                let Some(mask) = region.get(&key) else {
+                    assert_eq!(now, old, "block {key:?} changed outside the ring");
                     kept += 1;
-                } else if !changed.contains(&key) && points != before[&key] {
+                    continue;
+                };
+                if !changed.contains(&key) && now != old {
                     needed += 1; // an unchanged block whose surface a neighbour's change moved
                 }
-            }
-        }
-        assert!(kept > 100 && needed > 0, "{kept} blocks kept, {needed} needed the ring");
-    }
-
-    #[test]
-    fn the_changed_region_holds_every_surface_voxel_a_change_can_move() {
-        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
-        use std::collections::HashMap;
-        let scene = Scene::generate(5, &SceneConfig::default());
-        let k = Intrinsics::scannet_like(80, 60);
-        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
-        let (mut outside, mut inside) = (0, 0);
-        for pose in trajectory::walk(&scene, 60, &Default::default()).iter().step_by(6) {
-            let all = map.keys.clone();
-            let before: HashMap<_, _> = map.block_surfaces_in(0.0, &all).into_iter().collect();
-            let revision = map.revision();
-            let r = render::render(&scene, &k, pose);
-            map.integrate(&r.depth, None, &k, pose).unwrap();
-            let region: HashMap<_, _> = map.changed_region(revision).into_iter().collect();
-            assert_eq!(region.keys().count(), map.changed_blocks_and_neighbours(revision).len());
-            for (key, mask) in &region {
+                // Outside the block's mask nothing moved; the region read gives the rest.
                 let selected = |p: &SurfacePoint| mask[p.index as usize / 64] & (1 << (p.index % 64)) != 0;
-                let now = map.block_surfaces_in(0.0, &[*key]).pop().unwrap().1;
-                let old = before.get(key).cloned().unwrap_or_default();
-                // Outside the mask nothing changed; the region read gives the rest.
-                let kept = |ps: &[SurfacePoint]| ps.iter().filter(|p| !selected(p)).copied().collect::<Vec<_>>();
-                assert_eq!(kept(&now), kept(&old), "block {key:?}");
-                outside += kept(&now).len();
-                let read = map.block_surfaces_in_region(0.0, &[(*key, *mask)]).pop().unwrap().1;
+                let unselected = |ps: &[SurfacePoint]| ps.iter().filter(|p| !selected(p)).copied().collect::<Vec<_>>();
+                assert_eq!(unselected(&now), unselected(&old), "block {key:?}");
+                outside += unselected(&now).len();
+                let read = map.block_surfaces_in_region(0.0, &[(key, *mask)]).pop().unwrap().1;
                 assert_eq!(read, now.iter().filter(|p| selected(p)).copied().collect::<Vec<_>>());
                 inside += read.len();
             }
         }
+        assert!(kept > 100 && needed > 0, "{kept} blocks kept, {needed} needed the ring");
         assert!(outside > 1000 && inside > 1000, "{outside} surface voxels outside the region, {inside} in it");
     }
 
