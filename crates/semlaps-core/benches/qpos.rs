@@ -70,33 +70,33 @@ fn bench_incremental(c: &mut Criterion) {
         q.segment_count(),
         later[later.len() / 2]
     );
+    // Each iteration times one later key-frame's update from a copy of the state before it.
+    let replay = |iters: u64, update: &dyn Fn(&mut IncrementalQpos, usize)| {
+        let mut total = Duration::ZERO;
+        for n in 0..iters as usize {
+            let k = n % states.len();
+            let mut s = states[k].clone();
+            let t = Instant::now();
+            update(&mut s, half + k);
+            total += t.elapsed();
+        }
+        total
+    };
     // As the pipeline updates: from the surface of the changed region, read beforehand.
     c.bench_function("incremental qpos per key-frame from the map's surface (320x240, key every 10)", |b| {
         b.iter_custom(|iters| {
-            let mut total = Duration::ZERO;
-            for n in 0..iters as usize {
-                let k = n % states.len();
-                let mut s = states[k].clone();
-                let t = Instant::now();
-                std::hint::black_box(s.update_from_surface(&surfaces[half + k]).unwrap());
-                total += t.elapsed();
-            }
-            total
+            replay(iters, &|s, i| {
+                std::hint::black_box(s.update_from_surface(&surfaces[i]).unwrap());
+            })
         })
     });
     // Through `update` (whole blocks as lists, checked on the way in).
     c.bench_function("incremental qpos per key-frame (320x240, key every 10)", |b| {
         b.iter_custom(|iters| {
-            let mut total = Duration::ZERO;
-            for n in 0..iters as usize {
-                let k = n % states.len();
-                let mut s = states[k].clone();
-                let (bl, v, p, nn) = &updates[half + k];
-                let t = Instant::now();
+            replay(iters, &|s, i| {
+                let (bl, v, p, nn) = &updates[i];
                 std::hint::black_box(s.update(bl, v, p, nn).unwrap());
-                total += t.elapsed();
-            }
-            total
+            })
         })
     });
 }

@@ -366,23 +366,7 @@ impl VoxelMap {
     /// since the surface test and the normals read the six face neighbours of a voxel.
     /// (Blocks that only share an edge or a corner with a change read nothing of it.)
     pub fn changed_blocks_and_neighbours(&self, revision: u64) -> Vec<BlockKey> {
-        // Marks by block slot: a set of keys cost an insertion for each of the 7.
-        let mut taken = vec![false; self.blocks.len()];
-        for (i, &changed) in self.revisions.iter().enumerate() {
-            if changed <= revision {
-                continue;
-            }
-            let k = self.keys[i];
-            taken[i] = true;
-            for face in 0..6 {
-                if let Some(&j) = self.index.get(&face_neighbour(k, face)) {
-                    taken[j as usize] = true;
-                }
-            }
-        }
-        let mut keys: Vec<BlockKey> = (0..self.blocks.len()).filter(|&i| taken[i]).map(|i| self.keys[i]).collect();
-        keys.sort_unstable();
-        keys
+        self.changed_region(revision).into_iter().map(|(key, _)| key).collect()
     }
 
     /// What a change after `revision` may have done to the surface, block by block (by

@@ -73,7 +73,8 @@ impl VoxelMap {
     }
 
     /// `block_surfaces_in` over a region, e.g. `changed_region`: the surface voxels among
-    /// the voxels each block's mask selects (blocks in key order, each once).
+    /// the voxels each block's mask selects (blocks in key order, each once; keys the map
+    /// does not hold are skipped).
     pub fn block_surfaces_in_region(
         &self,
         min_weight: f32,
