@@ -14,8 +14,7 @@ pub fn segment(graph: &Graph, k: f64, min_size: u32) -> Result<Vec<u32>> {
     let order = graph.sorted_edges();
     let mut uf = UnionFind::new(graph.len());
     let mut internal = vec![0.0f64; graph.len()];
-    for &e in &order {
-        let (i, j, w) = graph.edges[e];
+    for &(i, j, w) in &order {
         let (a, b) = (uf.find(i), uf.find(j));
         if a == b {
             continue;
@@ -27,8 +26,7 @@ pub fn segment(graph: &Graph, k: f64, min_size: u32) -> Result<Vec<u32>> {
             internal[r as usize] = w; // edges come in ascending order
         }
     }
-    for &e in &order {
-        let (i, j, _) = graph.edges[e];
+    for &(i, j, _) in &order {
         let (a, b) = (uf.find(i), uf.find(j));
         if a != b && (uf.size(a) < min_size || uf.size(b) < min_size) {
             uf.union(a, b);

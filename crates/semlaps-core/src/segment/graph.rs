@@ -19,7 +19,7 @@ pub struct Graph {
 /// bucket's), then each bucket on its own. The weights of a surface spread over many
 /// binary orders of magnitude, so the buckets stay small: two to three times faster than
 /// one comparison sort of all edges.
-fn sort_by_buckets<T: Ord + Copy>(items: &mut Vec<(u64, T, u32)>) {
+fn sort_by_buckets(items: &mut Vec<(u64, u64)>) {
     const BITS: u32 = 12;
     let lo = items.iter().map(|e| e.0).min().unwrap_or(0);
     let hi = items.iter().map(|e| e.0).max().unwrap_or(0);
@@ -37,7 +37,7 @@ fn sort_by_buckets<T: Ord + Copy>(items: &mut Vec<(u64, T, u32)>) {
         start[b] += start[b - 1];
     }
     let mut next = start.clone();
-    let mut out = items.clone(); // every slot is written below
+    let mut out = vec![(0, 0); items.len()]; // every slot is written below
     for e in items.iter() {
         let b = bucket(e.0);
         out[next[b] as usize] = *e;
@@ -47,6 +47,20 @@ fn sort_by_buckets<T: Ord + Copy>(items: &mut Vec<(u64, T, u32)>) {
         out[w[0] as usize..w[1] as usize].sort_unstable();
     }
     *items = out;
+}
+
+/// An f64 as a u64 that orders as `f64::total_cmp` does, and back.
+fn total_order_key(w: f64) -> u64 {
+    let b = w.to_bits();
+    if b >> 63 == 1 {
+        !b
+    } else {
+        b | 1 << 63
+    }
+}
+
+fn from_total_order_key(k: u64) -> f64 {
+    f64::from_bits(if k >> 63 == 1 { k & !(1 << 63) } else { !k })
 }
 
 fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
@@ -180,26 +194,15 @@ impl Graph {
         self.positions.is_empty()
     }
 
-    /// Edge indices sorted by ascending weight (ties by endpoints: deterministic).
-    pub fn sorted_edges(&self) -> Vec<usize> {
-        // Sorting (key, index) pairs is several times faster than sorting indices through
-        // a comparator that looks the edges up. The key orders as `f64::total_cmp` does.
-        let total_order = |w: f64| {
-            let b = w.to_bits();
-            if b >> 63 == 1 {
-                !b
-            } else {
-                b | 1 << 63
-            }
-        };
-        let mut keyed: Vec<(u64, u64, u32)> = self
-            .edges
-            .iter()
-            .enumerate()
-            .map(|(k, &(i, j, w))| (total_order(w), ((i as u64) << 32) | j as u64, k as u32))
-            .collect();
+    /// The edges by ascending weight (ties by endpoints: deterministic).
+    pub fn sorted_edges(&self) -> Vec<(u32, u32, f64)> {
+        // The edges themselves, not indices into them: the merges then stream through
+        // them. Each pair is listed once, so (weight, endpoints) orders them all, and the
+        // weight comes back from its key bit for bit.
+        let mut keyed: Vec<(u64, u64)> =
+            self.edges.iter().map(|&(i, j, w)| (total_order_key(w), ((i as u64) << 32) | j as u64)).collect();
         sort_by_buckets(&mut keyed);
-        keyed.into_iter().map(|e| e.2 as usize).collect()
+        keyed.into_iter().map(|(k, ij)| ((ij >> 32) as u32, ij as u32, from_total_order_key(k))).collect()
     }
 
     /// Elements with the given edges (pairs i < j, each once); normals are normalised as
@@ -239,11 +242,8 @@ mod tests {
                 g.edges.push((i, j, weights[rng.random_range(0..weights.len())]));
             }
         }
-        let mut want: Vec<usize> = (0..g.edges.len()).collect();
-        want.sort_by(|&a, &b| {
-            let (ea, eb) = (&g.edges[a], &g.edges[b]);
-            ea.2.total_cmp(&eb.2).then((ea.0, ea.1).cmp(&(eb.0, eb.1)))
-        });
+        let mut want = g.edges.clone();
+        want.sort_by(|a, b| a.2.total_cmp(&b.2).then((a.0, a.1).cmp(&(b.0, b.1))));
         assert!(g.edges.len() > 100);
         assert_eq!(g.sorted_edges(), want);
     }
@@ -254,7 +254,7 @@ mod tests {
         // exact ties (one big bucket), and a single-valued case.
         let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
         for case in 0..3 {
-            let mut items: Vec<(u64, u64, u32)> = (0..30_000u32)
+            let mut items: Vec<(u64, u64)> = (0..30_000u64)
                 .map(|k| {
                     let w: f64 = match (case, rng.random_range(0..4)) {
                         (2, _) => 0.5,
@@ -262,8 +262,7 @@ mod tests {
                         (_, 1) => -rng.random_range(0.0..1e-9),
                         _ => 10f64.powf(rng.random_range(-12.0..0.6)),
                     };
-                    let b = w.to_bits();
-                    (if b >> 63 == 1 { !b } else { b | 1 << 63 }, rng.random_range(0..1000u64), k)
+                    (total_order_key(w), rng.random_range(0..1000u64) << 32 | k)
                 })
                 .collect();
             let mut want = items.clone();
@@ -271,6 +270,19 @@ mod tests {
             sort_by_buckets(&mut items);
             assert_eq!(items, want, "case {case}");
         }
+    }
+
+    #[test]
+    fn weights_come_back_from_their_sort_keys_bit_for_bit() {
+        let weights = [0.0, -0.0, 1e-300, 0.25, 1.0, 2.0, -1e-9, -3.0, f64::INFINITY, f64::MIN_POSITIVE];
+        for w in weights {
+            assert_eq!(from_total_order_key(total_order_key(w)).to_bits(), w.to_bits());
+        }
+        let mut keys: Vec<u64> = weights.iter().map(|&w| total_order_key(w)).collect();
+        keys.sort_unstable();
+        let mut want = weights.to_vec();
+        want.sort_by(f64::total_cmp);
+        assert_eq!(keys.into_iter().map(from_total_order_key).collect::<Vec<_>>(), want);
     }
 
     #[test]

@@ -865,7 +865,7 @@ impl IncrementalQpos {
                 &rest.iter().map(|r| wide(&normals[r.2 as usize])).collect::<Vec<_>>(),
                 self.pairs_among(&rest),
             )?;
-            let groups = merge_by_size(&graph, &graph.sorted_edges(), &self.cfg);
+            let groups = merge_by_size(graph.len(), &graph.sorted_edges(), &self.cfg);
             let count = groups.iter().max().map_or(0, |&m| m as usize + 1);
             let mut members: Vec<Vec<usize>> = vec![Vec::new(); count];
             for (k, &g) in groups.iter().enumerate() {

@@ -85,18 +85,17 @@ pub fn segment(graph: &Graph, cfg: &QposConfig) -> Result<Vec<u32>> {
         return Ok(Vec::new());
     }
     let order = graph.sorted_edges();
-    let labels = merge_by_size(graph, &order, cfg);
+    let labels = merge_by_size(graph.len(), &order, cfg);
     let labels = if cfg.cleanup { cleanup(graph, &labels, cfg) } else { labels };
-    Ok(merge_small(graph, &order, &labels, cfg.min_size()))
+    Ok(merge_small(graph.len(), &order, &labels, cfg.min_size()))
 }
 
-pub(super) fn merge_by_size(graph: &Graph, order: &[usize], cfg: &QposConfig) -> Vec<u32> {
+pub(super) fn merge_by_size(elements: usize, sorted_edges: &[(u32, u32, f64)], cfg: &QposConfig) -> Vec<u32> {
     let s = cfg.expected_size;
-    let mut uf = UnionFind::new(graph.len());
-    let mut total: f64 = graph.len() as f64 * (1.0 - s).abs();
-    let mut segments = graph.len() as f64;
-    for &e in order {
-        let (i, j, _) = graph.edges[e];
+    let mut uf = UnionFind::new(elements);
+    let mut total: f64 = elements as f64 * (1.0 - s).abs();
+    let mut segments = elements as f64;
+    for &(i, j, _) in sorted_edges {
         let (a, b) = (uf.find(i), uf.find(j));
         if a == b {
             continue;
@@ -180,9 +179,9 @@ fn adjacency(graph: &Graph) -> (Vec<u32>, Vec<u32>) {
     (degree, list)
 }
 
-fn merge_small(graph: &Graph, order: &[usize], labels: &[u32], min_size: u32) -> Vec<u32> {
+fn merge_small(elements: usize, sorted_edges: &[(u32, u32, f64)], labels: &[u32], min_size: u32) -> Vec<u32> {
     // Start from the current segments as sets, then absorb the small ones across the cheapest edges.
-    let mut uf = UnionFind::new(graph.len());
+    let mut uf = UnionFind::new(elements);
     let mut first = vec![u32::MAX; labels.iter().max().map_or(0, |&m| m as usize + 1)];
     for (i, &l) in labels.iter().enumerate() {
         let f = &mut first[l as usize];
@@ -195,8 +194,7 @@ fn merge_small(graph: &Graph, order: &[usize], labels: &[u32], min_size: u32) ->
             }
         }
     }
-    for &e in order {
-        let (i, j, _) = graph.edges[e];
+    for &(i, j, _) in sorted_edges {
         let (a, b) = (uf.find(i), uf.find(j));
         if a != b && (uf.size(a) < min_size || uf.size(b) < min_size) {
             uf.union(a, b);
