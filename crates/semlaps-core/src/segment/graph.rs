@@ -86,17 +86,33 @@ pub fn edge_weight(pi: &[f64; 3], ni: &[f64; 3], pj: &[f64; 3], nj: &[f64; 3]) -
     }
 }
 
-fn check_normals(normals: &[[f64; 3]]) -> Result<Vec<[f64; 3]>> {
-    normals
-        .iter()
-        .map(|n| {
-            if n.iter().any(|v| !v.is_finite()) {
-                return Ok([0.0; 3]); // documented: unknown normal, edges weigh 1
-            }
-            let len = dot(n, n).sqrt();
-            Ok(if len > 1e-9 { [n[0] / len, n[1] / len, n[2] / len] } else { [0.0; 3] })
-        })
-        .collect()
+/// A normal as the graph takes it: unit length, or all zero (an unknown normal, whose
+/// edges weigh 1) where it is not finite or too short to tell a direction.
+pub(crate) fn unit_normal(n: &[f64; 3]) -> [f64; 3] {
+    if n.iter().any(|v| !v.is_finite()) {
+        return [0.0; 3]; // documented: unknown normal, edges weigh 1
+    }
+    let len = dot(n, n).sqrt();
+    if len > 1e-9 {
+        [n[0] / len, n[1] / len, n[2] / len]
+    } else {
+        [0.0; 3]
+    }
+}
+
+fn unit_normals(normals: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    normals.iter().map(unit_normal).collect()
+}
+
+/// Weighted edges (i, j, w), each pair once, by ascending weight (ties by endpoints:
+/// deterministic).
+pub(crate) fn sort_edges(edges: impl Iterator<Item = (u32, u32, f64)>) -> Vec<(u32, u32, f64)> {
+    // Each pair is listed once, so (weight, endpoints) orders them all, and the weight
+    // comes back from its key bit for bit.
+    let mut keyed: Vec<(u64, u64)> =
+        edges.map(|(i, j, w)| (total_order_key(w), ((i as u64) << 32) | j as u64)).collect();
+    sort_by_buckets(&mut keyed);
+    keyed.into_iter().map(|(k, ij)| ((ij >> 32) as u32, ij as u32, from_total_order_key(k))).collect()
 }
 
 impl Graph {
@@ -149,7 +165,7 @@ impl Graph {
                 }
             }
         }
-        Ok(Graph::with_edges(centers.to_vec(), check_normals(normals)?, pairs))
+        Ok(Graph::with_edges(centers.to_vec(), unit_normals(normals), pairs))
     }
 
     /// A triangle mesh: vertices joined by face edges; vertex normals are the area-weighted
@@ -183,7 +199,7 @@ impl Graph {
         }
         pairs.sort_unstable();
         pairs.dedup();
-        Ok(Graph::with_edges(vertices.to_vec(), check_normals(&normals)?, pairs))
+        Ok(Graph::with_edges(vertices.to_vec(), unit_normals(&normals), pairs))
     }
 
     pub fn len(&self) -> usize {
@@ -194,21 +210,10 @@ impl Graph {
         self.positions.is_empty()
     }
 
-    /// The edges by ascending weight (ties by endpoints: deterministic).
+    /// The edges by ascending weight (ties by endpoints: deterministic): the edges
+    /// themselves, not indices into them, so that the merges stream through them.
     pub fn sorted_edges(&self) -> Vec<(u32, u32, f64)> {
-        // The edges themselves, not indices into them: the merges then stream through
-        // them. Each pair is listed once, so (weight, endpoints) orders them all, and the
-        // weight comes back from its key bit for bit.
-        let mut keyed: Vec<(u64, u64)> =
-            self.edges.iter().map(|&(i, j, w)| (total_order_key(w), ((i as u64) << 32) | j as u64)).collect();
-        sort_by_buckets(&mut keyed);
-        keyed.into_iter().map(|(k, ij)| ((ij >> 32) as u32, ij as u32, from_total_order_key(k))).collect()
-    }
-
-    /// Elements with the given edges (pairs i < j, each once); normals are normalised as
-    /// in `from_voxels`.
-    pub(crate) fn from_pairs(positions: Vec<[f64; 3]>, normals: &[[f64; 3]], pairs: Vec<(u32, u32)>) -> Result<Graph> {
-        Ok(Graph::with_edges(positions, check_normals(normals)?, pairs))
+        sort_edges(self.edges.iter().copied())
     }
 }
 

@@ -23,7 +23,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
-use super::graph::Graph;
+use super::graph::{edge_weight, sort_edges, unit_normal};
 use super::qpos::{merge_by_size, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
@@ -860,12 +860,15 @@ impl IncrementalQpos {
         let mut created = Vec::new();
         let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         if !rest.is_empty() {
-            let graph = Graph::from_pairs(
-                rest.iter().map(|r| wide(&centers[r.2 as usize])).collect(),
-                &rest.iter().map(|r| wide(&normals[r.2 as usize])).collect::<Vec<_>>(),
-                self.pairs_among(&rest),
-            )?;
-            let groups = merge_by_size(graph.len(), &graph.sorted_edges(), &self.cfg);
+            // The graph of batch QPOS among them, its edges weighed as they are listed.
+            let units: Vec<[f64; 3]> = rest.iter().map(|r| unit_normal(&wide(&normals[r.2 as usize]))).collect();
+            let pos = |k: u32| wide(&centers[rest[k as usize].2 as usize]);
+            let edges = sort_edges(
+                self.pairs_among(&rest)
+                    .into_iter()
+                    .map(|(i, j)| (i, j, edge_weight(&pos(i), &units[i as usize], &pos(j), &units[j as usize]))),
+            );
+            let groups = merge_by_size(rest.len(), &edges, &self.cfg);
             let count = groups.iter().max().map_or(0, |&m| m as usize + 1);
             let mut members: Vec<Vec<usize>> = vec![Vec::new(); count];
             for (k, &g) in groups.iter().enumerate() {
@@ -1359,7 +1362,7 @@ mod storage_tests {
         let mut pairs = q.pairs_among(&slots);
         pairs.sort_unstable();
         let c: Vec<[f64; 3]> = new.iter().map(|v| v.map(|x| x as f64 * 0.02)).collect();
-        let graph = Graph::from_voxels(&new, &c, &vec![[0.0, 0.0, 1.0]; new.len()], 26).unwrap();
+        let graph = crate::segment::Graph::from_voxels(&new, &c, &vec![[0.0, 0.0, 1.0]; new.len()], 26).unwrap();
         let mut want: Vec<(u32, u32)> = graph.edges.iter().map(|e| (e.0, e.1)).collect();
         want.sort_unstable();
         assert!(want.len() > 100, "{} pairs", want.len());
