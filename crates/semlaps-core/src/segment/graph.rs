@@ -90,7 +90,7 @@ pub fn edge_weight(pi: &[f64; 3], ni: &[f64; 3], pj: &[f64; 3], nj: &[f64; 3]) -
 /// edges weigh 1) where it is not finite or too short to tell a direction.
 pub(crate) fn unit_normal(n: &[f64; 3]) -> [f64; 3] {
     if n.iter().any(|v| !v.is_finite()) {
-        return [0.0; 3]; // documented: unknown normal, edges weigh 1
+        return [0.0; 3];
     }
     let len = dot(n, n).sqrt();
     if len > 1e-9 {
