@@ -1,7 +1,8 @@
 """SegConvNet speed with onnxruntime: a full run over a room-size map's segments, and
 exact incremental updates after 5 and 50 segments changed (ms per update, and how many
 segments each layer re-ran), plus a full run at 2000 segments. Also the cost of the
-segment table itself (`IncrementalQpos.table`).
+segment table itself (`IncrementalQpos.table`) and of the weight-net's inputs, which
+the runtime computes natively (`_core.segconv_kernel_inputs`).
 
     python benches/segconv.py [--model M.onnx] [--frames 300] [--threads N]
     (after `maturin develop --release`)
@@ -14,6 +15,7 @@ import time
 
 import numpy as np
 
+from semlaps import _core
 from semlaps.pipeline import Mapper, MapperConfig
 from semlaps.runtime.segconv import IncrementalSegConv, SegConvRuntime
 from semlaps.segments import map_segments
@@ -66,6 +68,11 @@ def main() -> None:
     print(f"room map: {s} segments, {len(seg.voxels)} voxels, K = {rt.k}")
     table_ms = median_ms(lambda: mapper.segments.table(mapper.map, rt.k))
     print(f"segment table (IncrementalQpos.table):  {table_ms:7.1f} ms")
+    geometry = [np.ascontiguousarray(x[name], np.float32) for name in ("centres", "normals", "covariances")]
+    every = np.arange(s, dtype=np.int64)
+    flags = (rt.config["view_invariant"], rt.config["directional_variances"])
+    kernel_ms = median_ms(lambda: _core.segconv_kernel_inputs(*geometry, x["neighbours"], every, *flags))
+    print(f"weight-net inputs, all {s} segments:   {kernel_ms:7.2f} ms")
     print(f"full run, {s} segments:                {median_ms(lambda: rt(x)):7.1f} ms")
     rng = np.random.default_rng(0)
     for changed in (5, 50):

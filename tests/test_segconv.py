@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="SegConvNet needs the train extra (torch)")
@@ -73,6 +74,11 @@ def test_native_kernel_inputs_equal_torch(config):
     # f32 rounding, amplified where n_x is nearly along the offset (v is then normalised
     # from a short vector): measured 2.7e-5 at worst here.
     assert abs(got - want).max() < 1e-4
+    # Arrays that are not C-contiguous are read as well (copied), to the same values.
+    strided = [np.asfortranarray(a.numpy()) for a in (c, n, s)]
+    again = _core.segconv_kernel_inputs(*strided, nb.numpy(), rows.numpy(),
+                                        config.view_invariant, config.directional_variances)  # fmt: skip
+    assert np.array_equal(again, got)
     with pytest.raises(ValueError, match="out of range"):
         _core.segconv_kernel_inputs(c.numpy(), n.numpy(), s.numpy(), nb.numpy() + 200, rows.numpy())
 

@@ -471,25 +471,29 @@ pub fn segconv_kernel_inputs<'py>(
     view_invariant: bool,
     directional_variances: bool,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
-    let triples = |a: &PyReadonlyArray2<'py, f32>, what: &str| -> PyResult<Vec<[f32; 3]>> {
-        let v = a.as_array();
-        if v.shape()[1] != 3 {
-            return Err(PyValueError::new_err(format!("{what} must have shape (S, 3), got {:?}", v.shape())));
+    let (c, n, cov) = (centres.as_array(), normals.as_array(), covariances.as_array());
+    for (what, shape) in [("centres", c.shape()), ("normals", n.shape())] {
+        if shape[1] != 3 {
+            return Err(PyValueError::new_err(format!("{what} must have shape (S, 3), got {shape:?}")));
         }
-        Ok(v.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect())
-    };
-    let (c, n) = (triples(&centres, "centres")?, triples(&normals, "normals")?);
-    let cov = covariances.as_array();
+    }
     if cov.shape()[1..] != [3, 3] {
         return Err(PyValueError::new_err(format!("covariances must have shape (S, 3, 3), got {:?}", cov.shape())));
     }
-    let cov: Vec<[f32; 9]> = cov.outer_iter().map(|m| std::array::from_fn(|i| m[[i / 3, i % 3]])).collect();
+    let (c, n, cov) = (fixed_rows::<3, _>(&c), fixed_rows::<3, _>(&n), fixed_rows::<9, _>(&cov));
     let nb = neighbours.as_array();
     let k = nb.shape()[1];
-    if nb.iter().any(|&j| j < 0) || rows.as_array().iter().any(|&r| r < 0) {
+    let mut negative = rows.as_array().iter().any(|&r| r < 0);
+    let nb: Vec<u32> = nb
+        .iter()
+        .map(|&j| {
+            negative |= j < 0;
+            j.clamp(0, u32::MAX as i64) as u32
+        })
+        .collect();
+    if negative {
         return Err(PyValueError::new_err("neighbour indices and rows must be non-negative"));
     }
-    let nb: Vec<u32> = nb.iter().map(|&j| j.min(u32::MAX as i64) as u32).collect();
     let rows: Vec<usize> = rows.as_array().iter().map(|&r| r as usize).collect();
     let layout = pair_features::KernelLayout { view_invariant, directional_variances };
     let s = pair_features::Segments { centres: &c, normals: &n, covariances: &cov, neighbours: &nb, k };
@@ -497,6 +501,24 @@ pub fn segconv_kernel_inputs<'py>(
     let out = numpy::ndarray::Array3::from_shape_vec((rows.len(), k, layout.width()), out)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(out.into_pyarray(py))
+}
+
+/// The rows of a float32 array with `N` values per row (its trailing axes, checked by
+/// the caller): borrowed where the array is C-contiguous, as the runtime passes them,
+/// else copied.
+fn fixed_rows<'a, const N: usize, D: numpy::ndarray::Dimension>(
+    a: &'a numpy::ndarray::ArrayView<'a, f32, D>,
+) -> std::borrow::Cow<'a, [[f32; N]]>
+where
+    [f32; N]: bytemuck::Pod,
+{
+    match a.as_slice().and_then(|values| bytemuck::try_cast_slice(values).ok()) {
+        Some(rows) => std::borrow::Cow::Borrowed(rows),
+        None => {
+            let values: Vec<f32> = a.iter().copied().collect();
+            std::borrow::Cow::Owned(values.chunks_exact(N).map(|r| std::array::from_fn(|i| r[i])).collect())
+        }
+    }
 }
 
 /// One segment map as `segconv_rerun` reads it: a dict of C-contiguous arrays.

@@ -130,18 +130,122 @@ fn pair(s: &Segments, x: usize, y: usize) -> [f32; FULL_WIDTH] {
 /// Values per pair with every input (`KernelLayout::width` of the full layout).
 const FULL_WIDTH: usize = 13;
 
+/// Neighbours computed side by side: the pair features of a row's neighbours are
+/// computed term by term across this many lanes, which the compiler turns into vector
+/// instructions (the scalar `pair`, one neighbour at a time, is bound by its square roots
+/// and divisions). Same operations in the same order, so the same bits.
+const LANES: usize = 8;
+
 /// Writes the inputs of row `x` (its k neighbours) into `out`, `W` values per pair: a
 /// length known when compiling makes each pair's copy a few moves, not a memcpy call.
 #[inline]
 fn row_into<const W: usize>(s: &Segments, x: usize, out: &mut [f32]) {
-    for (slot, &y) in out.chunks_exact_mut(W).zip(&s.neighbours[x * s.k..(x + 1) * s.k]) {
-        let slot: &mut [f32; W] = slot.try_into().expect("chunks of W");
-        if W == 3 {
+    let neighbours = &s.neighbours[x * s.k..(x + 1) * s.k];
+    if W == 3 {
+        for (slot, &y) in out.chunks_exact_mut(W).zip(neighbours) {
             slot.copy_from_slice(&sub(s.centres[y as usize], s.centres[x])[..W]);
-        } else {
-            slot.copy_from_slice(&pair(s, x, y as usize)[..W]);
+        }
+        return;
+    }
+    let mut lanes = neighbours.chunks_exact(LANES);
+    let mut slots = out.chunks_exact_mut(W * LANES);
+    for (ys, slot) in (&mut lanes).zip(&mut slots) {
+        let values = pairs_in_lanes(s, x, ys.try_into().expect("chunks of LANES"));
+        for (l, pair) in slot.chunks_exact_mut(W).enumerate() {
+            pair.copy_from_slice(&values[l][..W]);
         }
     }
+    let done = neighbours.len() - lanes.remainder().len();
+    for (slot, &y) in out[done * W..].chunks_exact_mut(W).zip(lanes.remainder()) {
+        slot.copy_from_slice(&pair(s, x, y as usize)[..W]);
+    }
+}
+
+/// `row_into` of the full layout, built for AVX2: eight lanes in one register.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn full_row_avx2(s: &Segments, x: usize, out: &mut [f32]) {
+    row_into::<FULL_WIDTH>(s, x, out)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn full_row_avx2(s: &Segments, x: usize, out: &mut [f32]) {
+    row_into::<FULL_WIDTH>(s, x, out)
+}
+
+/// `pair(s, x, y)` for the `LANES` neighbours `ys`, term by term across them. Lanes
+/// where r is zero or n_x lies along r^ (the segment itself; rare otherwise) take the
+/// scalar `pair`, which handles them.
+#[inline(always)]
+fn pairs_in_lanes(s: &Segments, x: usize, ys: &[u32; LANES]) -> [[f32; FULL_WIDTH]; LANES] {
+    type L = [f32; LANES];
+    #[inline(always)]
+    fn lane(f: impl Fn(usize) -> f32) -> L {
+        std::array::from_fn(f)
+    }
+    let (cx, nx, cov_x) = (s.centres[x], s.normals[x], &s.covariances[x]);
+    let y = ys.map(|y| y as usize);
+    let r: [L; 3] = std::array::from_fn(|a| lane(|l| s.centres[y[l]][a] - cx[a]));
+    let ny: [L; 3] = std::array::from_fn(|a| lane(|l| s.normals[y[l]][a]));
+    let cov_y: [L; 9] = std::array::from_fn(|e| lane(|l| s.covariances[y[l]][e]));
+    let dot3 = |a: [&L; 3], b: [&L; 3]| lane(|l| a[0][l] * b[0][l] + a[1][l] * b[1][l] + a[2][l] * b[2][l]);
+    let dot_fixed = |a: [&L; 3], b: [f32; 3]| lane(|l| a[0][l] * b[0] + a[1][l] * b[1] + a[2][l] * b[2]);
+    let dist = lane(|l| (r[0][l] * r[0][l] + r[1][l] * r[1][l] + r[2][l] * r[2][l]).sqrt());
+    let inv = lane(|l| 1.0 / dist[l].max(ZERO_OFFSET));
+    let r_hat: [L; 3] = std::array::from_fn(|a| lane(|l| r[a][l] * inv[l]));
+    let r_hat_ref = [&r_hat[0], &r_hat[1], &r_hat[2]];
+    // v: n_x without its r^ component, normalised.
+    let along = dot_fixed(r_hat_ref, nx);
+    let v_raw: [L; 3] = std::array::from_fn(|a| lane(|l| nx[a] - r_hat[a][l] * along[l]));
+    let v_norm = lane(|l| (v_raw[0][l] * v_raw[0][l] + v_raw[1][l] * v_raw[1][l] + v_raw[2][l] * v_raw[2][l]).sqrt());
+    let v_inv = lane(|l| 1.0 / v_norm[l]);
+    let v: [L; 3] = std::array::from_fn(|a| lane(|l| v_raw[a][l] * v_inv[l]));
+    let w: [L; 3] = [
+        lane(|l| r_hat[1][l] * v[2][l] - r_hat[2][l] * v[1][l]),
+        lane(|l| r_hat[2][l] * v[0][l] - r_hat[0][l] * v[2][l]),
+        lane(|l| r_hat[0][l] * v[1][l] - r_hat[1][l] * v[0][l]),
+    ];
+    let ny_x_nx: [L; 3] = [
+        lane(|l| ny[1][l] * nx[2] - ny[2][l] * nx[1]),
+        lane(|l| ny[2][l] * nx[0] - ny[0][l] * nx[2]),
+        lane(|l| ny[0][l] * nx[1] - ny[1][l] * nx[0]),
+    ];
+    let (r_ref, ny_ref) = ([&r[0], &r[1], &r[2]], [&ny[0], &ny[1], &ny[2]]);
+    let (v_ref, w_ref) = ([&v[0], &v[1], &v[2]], [&w[0], &w[1], &w[2]]);
+    // sqrt(u^T cov u), summed in `spread`'s order.
+    #[inline(always)]
+    fn spread_of(r_hat: &[L; 3], cov: impl Fn(usize, usize) -> f32) -> L {
+        lane(|l| {
+            let u = [r_hat[0][l], r_hat[1][l], r_hat[2][l]];
+            let mut q = u[0] * cov(0, l) * u[0];
+            for e in 1..9 {
+                q += u[e / 3] * cov(e, l) * u[e % 3];
+            }
+            q.max(0.0).sqrt()
+        })
+    }
+    let terms: [L; FULL_WIDTH] = [
+        r[0],
+        r[1],
+        r[2],
+        dot_fixed(ny_ref, nx),
+        along,
+        dot3(r_hat_ref, ny_ref),
+        dot3(ny_ref, v_ref),
+        dot3(ny_ref, w_ref),
+        dot_fixed(r_ref, nx),
+        dot3(r_ref, [&ny_x_nx[0], &ny_x_nx[1], &ny_x_nx[2]]),
+        dist,
+        spread_of(&r_hat, |e, _| cov_x[e]),
+        spread_of(&r_hat, |e, l| cov_y[e][l]),
+    ];
+    let mut out: [[f32; FULL_WIDTH]; LANES] = std::array::from_fn(|l| std::array::from_fn(|t| terms[t][l]));
+    for l in 0..LANES {
+        if !(dist[l] > ZERO_OFFSET && v_norm[l] > PARALLEL) {
+            out[l] = pair(s, x, y[l]);
+        }
+    }
+    out
 }
 
 /// Kernel inputs (rows.len() x k x layout.width(), row-major) of the segments `rows`.
@@ -165,9 +269,14 @@ pub fn kernel_inputs(s: &Segments, rows: &[usize], layout: KernelLayout) -> Resu
     }
     let d = layout.width();
     let mut out = vec![0.0f32; rows.len() * s.k * d];
+    let avx2 = crate::map::has_avx2_fma();
     out.par_chunks_mut(s.k * d).zip(rows.par_iter()).for_each(|(block, &x)| match d {
         3 => row_into::<3>(s, x, block),
         11 => row_into::<11>(s, x, block),
+        _ if avx2 => {
+            // SAFETY: the CPU has AVX2 and FMA (`has_avx2_fma`).
+            unsafe { full_row_avx2(s, x, block) }
+        }
         _ => row_into::<FULL_WIDTH>(s, x, block),
     });
     Ok(out)
