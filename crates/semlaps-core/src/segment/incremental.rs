@@ -512,6 +512,17 @@ impl IncrementalQpos {
         self.segments.get(id as usize).map_or(0, |s| if s.stats.count > 0 { s.generation } else { 0 })
     }
 
+    /// Which of the blocks holding elements (by slot, as `segment_block_slots` names
+    /// them) satisfy `keep`, given their keys; in parallel.
+    pub(super) fn blocks_where(&self, keep: impl Fn(&BlockKey) -> bool + Sync) -> Vec<bool> {
+        self.blocks.par_iter().map(|b| keep(&b.key)).collect()
+    }
+
+    /// The slots of the blocks segment `id` has elements in (see `blocks_where`).
+    pub(super) fn segment_block_slots(&self, id: u32) -> impl Iterator<Item = usize> + '_ {
+        self.segments.get(id as usize).into_iter().flat_map(|s| s.blocks.iter().map(|b| b.0 as usize))
+    }
+
     /// The elements of segment `id`, block by block: (block key, voxel indices in the block).
     pub fn members(&self, id: u32) -> impl Iterator<Item = (BlockKey, impl Iterator<Item = usize> + '_)> + '_ {
         self.segments.get(id as usize).into_iter().flat_map(move |s| {

@@ -25,17 +25,15 @@ pub struct TableCache {
     /// Per segment id: its generation and means.
     rows: Vec<Option<(u64, MapMeans)>>,
     reused: usize,
-    /// Per segment id: its centroid and nearest segments (ids) in the last table.
-    nearest: Vec<Option<LastNearest>>,
+    /// Per segment id: its centroid in the last table (None: it had no row) ...
+    nearest: Vec<Option<[f64; 3]>>,
+    /// ... and its nearest segments (ids), `nearest_k` per id, flat: one allocation
+    /// for all rows.
+    nearest_ids: Vec<u32>,
+    nearest_k: usize,
     /// Median distance to the farthest of a row's nearest segments in the last table.
     reach: f64,
     nearest_reused: usize,
-}
-
-#[derive(Clone, Debug)]
-struct LastNearest {
-    centroid: [f64; 3],
-    ids: Vec<u32>,
 }
 
 impl TableCache {
@@ -69,11 +67,16 @@ impl IncrementalQpos {
             Some((id, revision)) if id == map.id() && revision <= map.revision() => Some(revision),
             _ => None,
         };
+        // Which blocks are unchanged since the cached rows were read: looked up once
+        // per block, not once per segment in it.
+        let unchanged = match since {
+            Some(since) => self.blocks_where(|key| map.block_revision(key).is_some_and(|r| r <= since)),
+            None => Vec::new(),
+        };
         let cached = |id: u32| -> Option<MapMeans> {
-            let since = since?;
+            since?;
             let (generation, means) = cache.rows.get(id as usize)?.as_ref()?;
-            let fresh = *generation == self.generation(id)
-                && self.members(id).all(|(key, _)| map.block_revision(&key).is_some_and(|r| r <= since));
+            let fresh = *generation == self.generation(id) && self.segment_block_slots(id).all(|b| unchanged[b]);
             fresh.then(|| means.clone())
         };
         let rows: Vec<(bool, MapMeans)> = ids
@@ -165,7 +168,11 @@ where
 /// and surviving rows keep their order, so even ties fall the same way. Otherwise the
 /// farthest of the last members, where they all exist, bounds the search.
 fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut TableCache) -> Vec<u32> {
-    let last = |id: u32| cache.nearest.get(id as usize).and_then(|e| e.as_ref()).filter(|e| e.ids.len() == k);
+    // A row's centroid and nearest ids in the last table, if it had one with this k.
+    let last = |id: u32| {
+        let c = cache.nearest.get(id as usize)?.as_ref().filter(|_| cache.nearest_k == k)?;
+        Some((c, &cache.nearest_ids[id as usize * k..(id as usize + 1) * k]))
+    };
     let mut row_of = vec![u32::MAX; cache.nearest.len()];
     // Where centroids appeared, moved (both places) or went away since the last table.
     let mut changed: Vec<[f64; 3]> = Vec::new();
@@ -174,14 +181,14 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
             *slot = r as u32;
         }
         match cache.nearest.get(id as usize).and_then(|e| e.as_ref()) {
-            Some(e) if e.centroid == *c => {}
-            Some(e) => changed.extend([e.centroid, *c]),
+            Some(last) if last == c => {}
+            Some(last) => changed.extend([*last, *c]),
             None => changed.push(*c),
         }
     }
     for (id, e) in cache.nearest.iter().enumerate() {
-        if let (Some(e), u32::MAX) = (e, row_of[id]) {
-            changed.push(e.centroid);
+        if let (Some(last), u32::MAX) = (e, row_of[id]) {
+            changed.push(*last);
         }
     }
     let changed = PointGrid::new(&changed, cache.reach);
@@ -192,13 +199,13 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
         .zip(ids.par_iter().zip(centroids))
         .enumerate()
         .map_init(Vec::new, |found, (r, (row, (&id, c)))| {
-            let Some(e) = last(id) else {
+            let Some((last_centroid, last_ids)) = last(id) else {
                 search.row(r, None, found, row);
                 return false;
             };
             // The last members, as rows of this table, and the farthest of them.
             let mut far = 0f64;
-            for (slot, &m) in row.iter_mut().zip(&e.ids) {
+            for (slot, &m) in row.iter_mut().zip(last_ids) {
                 match row_of.get(m as usize).copied().filter(|&q| q != u32::MAX) {
                     Some(q) => {
                         *slot = q;
@@ -210,7 +217,7 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
                     }
                 }
             }
-            if e.centroid == *c && !changed.any_within(c, far) {
+            if last_centroid == c && !changed.any_within(c, far) {
                 return true;
             }
             search.row(r, Some(far), found, row);
@@ -222,12 +229,17 @@ fn nearest_rows(ids: &[u32], centroids: &[[f64; 3]], k: usize, cache: &mut Table
         rows.chunks_exact(k).zip(centroids).map(|(row, c)| distance2(c, &centroids[row[k - 1] as usize])).collect();
     let mid = reach.len() / 2;
     cache.reach = if reach.is_empty() { 0.0 } else { reach.select_nth_unstable_by(mid, f64::total_cmp).1.sqrt() };
-    let max_id = ids.last().map_or(0, |&id| id as usize + 1);
+    let max_id = ids.last().map_or(0, |&id| id as usize + 1).max(cache.rows.len());
     cache.nearest.clear();
-    cache.nearest.resize(max_id.max(cache.rows.len()), None);
+    cache.nearest.resize(max_id, None);
+    cache.nearest_ids.clear();
+    cache.nearest_ids.resize(max_id * k, 0);
+    cache.nearest_k = k;
     for (row, (&id, c)) in rows.chunks_exact(k).zip(ids.iter().zip(centroids)) {
-        let ids = row.iter().map(|&j| ids[j as usize]).collect();
-        cache.nearest[id as usize] = Some(LastNearest { centroid: *c, ids });
+        cache.nearest[id as usize] = Some(*c);
+        for (slot, &j) in cache.nearest_ids[id as usize * k..].iter_mut().zip(row) {
+            *slot = ids[j as usize];
+        }
     }
     rows
 }
