@@ -2,12 +2,16 @@
 room mesh of about 100k vertices and on a Kinect-noise voxel map, with their quality
 (USE, OSE) against the instance ground truth, and incremental QPOS per key-frame as the
 pipeline calls it (`update_map`: reading the changed surface from the map included).
+With `--cadence`, also how incremental QPOS compares with batch QPOS on the final map
+when it updates every frame, every 5th or every 10th (every frame integrated; a few
+minutes).
 
-    python benches/qpos.py            (after `maturin develop --release`)
+    python benches/qpos.py [--cadence]      (after `maturin develop --release`)
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
 
@@ -35,7 +39,58 @@ def row(name: str, ms: float, m: dict) -> None:
     )
 
 
+def surface_truth(vmap, seq):
+    """The map's surface and, per surface voxel, the instance and class of the nearest
+    ground-truth vertex."""
+    s = vmap.surface(min_weight=2.0)
+    mesh = seq.scene.gt_mesh()
+    _, idx = cKDTree(mesh["vertices"]).query(s["centers"])
+    truth = mesh["instances"][idx].astype(np.uint32)
+    classes = nyu40_to_scannet20(mesh["labels"][idx]).astype(np.uint32)
+    return s, truth, classes
+
+
+CADENCES = (1, 5, 10)
+CADENCE_SEQUENCES = ((7, None, 200), (3, None, 200), (11, "living", 121), (5, "office", 200))
+
+
+def cadence() -> None:
+    """Incremental QPOS updated every k-th frame (and on the last) against batch QPOS on the
+    final map: segments, and USE and OSE as ratios to batch (1.00: as good as batch)."""
+    print(f"\nincremental / batch QPOS on the final map, by update cadence ({', '.join(map(str, CADENCES))} frames)")
+    head = f"{'sequence':22s} {'batch: segs':>11s} {'USE%':>6s} {'OSE%':>6s}"
+    print(head + "".join(f" | every {k:2d}: {'segs':>5s} {'USE':>5s} {'OSE':>5s}" for k in CADENCES))
+    for seed, kind, frames in CADENCE_SEQUENCES:
+        kw = {} if kind is None else {"kind": kind}
+        seq = SyntheticSequence(seed=seed, frames=frames, width=320, height=240, sensor="kinect", **kw)
+        vmap = _core.VoxelMap()
+        runs = {k: _core.IncrementalQpos() for k in CADENCES}
+        read_up_to = dict.fromkeys(CADENCES, 0)  # the map revision each run has followed
+        for i in range(len(seq)):
+            fr = seq[i]
+            vmap.integrate(fr.depth, fr.intrinsics, fr.pose, fr.color)
+            for k, run in runs.items():
+                if i % k == 0 or i == len(seq) - 1:
+                    run.update_map(vmap, read_up_to[k], min_weight=2.0)
+                    read_up_to[k] = vmap.revision
+        s, truth, classes = surface_truth(vmap, seq)
+        batch = _core.segmentation_metrics(_core.qpos_voxels(s["voxels"], s["centers"], s["normals"]), truth, classes)
+        order = np.lexsort(s["voxels"].T[::-1])
+        name = f"seed {seed} {kind or 'default'}"
+        line = f"{name:22s} {batch['segments']:11d} {100 * batch['use']:6.1f} {100 * batch['ose']:6.2f}"
+        for k in CADENCES:
+            _, seg = runs[k].assignments()
+            m = _core.segmentation_metrics(seg, truth[order], classes[order])
+            line += f" | {'':9s} {m['segments']:5d} {m['use'] / batch['use']:5.2f} {m['ose'] / batch['ose']:5.2f}"
+        print(line)
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument(
+        "--cadence", action="store_true", help="also compare incremental with batch QPOS by update cadence"
+    )
+    args = parser.parse_args()
     header = f"{'':34s} {'ms':>8s} {'segs':>7s} {'mean':>6s} {'std':>6s} {'USE%':>6s} {'OSE%':>6s}"
     gt = _core.SyntheticScene(3, "office", False).gt_mesh(0.04)
     v, f = gt["vertices"], gt["faces"]
@@ -61,21 +116,17 @@ def main() -> None:
         t = time.perf_counter()
         inc.update_map(vmap, rev, min_weight=2.0)
         per_frame.append(time.perf_counter() - t)
-    s = vmap.surface(min_weight=2.0)
-    mesh = seq.scene.gt_mesh()
-    _, idx = cKDTree(mesh["vertices"]).query(s["centers"])
-    truth = mesh["instances"][idx].astype(np.uint32)
-    classes = nyu40_to_scannet20(mesh["labels"][idx]).astype(np.uint32)
-    args = (s["voxels"], s["centers"], s["normals"])
+    s, truth, classes = surface_truth(vmap, seq)
+    voxels = (s["voxels"], s["centers"], s["normals"])
     print(f"\nvoxel map (Kinect noise, 31 key-frames): {len(s['voxels'])} surface voxels")
     print(header)
     for rule in ("global", "local"):
-        seg, ms = timed(lambda rule=rule: _core.qpos_voxels(*args, merge_rule=rule))
+        seg, ms = timed(lambda rule=rule: _core.qpos_voxels(*voxels, merge_rule=rule))
         row(f"QPOS {rule}", ms, _core.segmentation_metrics(seg, truth, classes))
-    seg, ms = timed(lambda: _core.felzenszwalb_voxels(*args, k=1e-4, min_size=15))
+    seg, ms = timed(lambda: _core.felzenszwalb_voxels(*voxels, k=1e-4, min_size=15))
     row("Felzenszwalb k=1e-4 min 15", ms, _core.segmentation_metrics(seg, truth, classes))
-    count = int(_core.qpos_voxels(*args).max()) + 1
-    seg, ms = timed(lambda: _core.supervoxel_voxels(*args, count))
+    count = int(_core.qpos_voxels(*voxels).max()) + 1
+    seg, ms = timed(lambda: _core.supervoxel_voxels(*voxels, count))
     row("supervoxels (Lin et al.), same count", ms, _core.segmentation_metrics(seg, truth, classes))
     vox, seg = inc.assignments()
     order = np.lexsort(s["voxels"].T[::-1])
@@ -84,6 +135,8 @@ def main() -> None:
         statistics.median(per_frame) * 1000.0,
         _core.segmentation_metrics(seg, truth[order], classes[order]),
     )
+    if args.cadence:
+        cadence()
 
 
 if __name__ == "__main__":
