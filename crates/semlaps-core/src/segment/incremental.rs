@@ -11,6 +11,9 @@
 //!   when there is one.
 //! - Touched segments still below `min_size` merge into the bordering segment they fit
 //!   best, when the cost is within the gate and the union is not too large.
+//! - Touched segments above twice the expected size are split by the merges of batch QPOS
+//!   among their own elements: with frequent updates, the new voxels come a few at a time,
+//!   and groups too small to stand alone keep joining the segments beside them.
 //!
 //! Segment ids are stable (a segment keeps its id while it has elements) and every update
 //! reports exactly which segments were created, changed and removed. The boundary
@@ -24,7 +27,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::graph::{edge_weight, sort_edges, unit_normal};
-use super::qpos::{merge_by_size, QposConfig};
+use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
     prefetch_lines, BlockSurface, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE,
@@ -38,6 +41,10 @@ type BlockKey = [i32; 3];
 /// Normals that turned by less than this (about 2 degrees) do not update their segment.
 const NORMAL_TOLERANCE_COS: f64 = 0.9994;
 const NONE: u32 = u32::MAX;
+/// Touched segments larger than this many times the expected size are split. (Updated on
+/// every frame, a synthetic room's largest segments reached 8 to 13 times the expected
+/// size, against 2.5 for batch QPOS; splitting at 1.5 or 1.75 times raised OSE.)
+const SPLIT_FACTOR: f64 = 2.0;
 const EMPTY_SLOT: u16 = u16::MAX;
 
 /// A surface voxel. Centres and normals are kept as the map gives them (f32: half the
@@ -612,9 +619,15 @@ impl IncrementalQpos {
     /// an element yet: found through the block windows, by marking them in their blocks'
     /// segment arrays for the while (the marks are cleared before returning).
     fn pairs_among(&mut self, voxels: &[(u32, u16, u32)]) -> Vec<(u32, u32)> {
+        self.pairs_among_marked(voxels, NONE)
+    }
+
+    /// `pairs_among` for voxels whose segment array entry is `now` (NONE, or the segment
+    /// they all belong to), which it is again on return.
+    fn pairs_among_marked(&mut self, voxels: &[(u32, u16, u32)], now: u32) -> Vec<(u32, u32)> {
         const MARK: u32 = 1 << 31;
         for (k, &(b, l, _)) in voxels.iter().enumerate() {
-            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], NONE);
+            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], now);
             self.blocks[b as usize].segment[l as usize] = MARK | k as u32;
         }
         let mut pairs = Vec::with_capacity(voxels.len() * 8);
@@ -631,9 +644,56 @@ impl IncrementalQpos {
             }
         }
         for &(b, l, _) in voxels {
-            self.blocks[b as usize].segment[l as usize] = NONE;
+            self.blocks[b as usize].segment[l as usize] = now;
         }
         pairs
+    }
+
+    /// Splits segment `id` by the merges of batch QPOS among its own elements (and the
+    /// pieces below `min_size` into the piece across their cheapest edge). The largest
+    /// piece keeps the id; the new ids of the others are returned.
+    fn split(&mut self, id: u32, min_size: u32) -> Vec<u32> {
+        let mut own: Vec<(u32, u16, u32)> = Vec::new();
+        let (mut centers, mut units) = (Vec::new(), Vec::new());
+        for &(b, _) in &self.segments[id as usize].blocks {
+            for e in self.blocks[b as usize].items.iter().filter(|e| e.segment == id) {
+                own.push((b, e.local, own.len() as u32));
+                centers.push(e.pos());
+                units.push(unit_normal(&e.normal()));
+            }
+        }
+        let pairs = self.pairs_among_marked(&own, id);
+        let edges = sort_edges(pairs.into_iter().map(|(i, j)| {
+            let (i_, j_) = (i as usize, j as usize);
+            (i, j, edge_weight(&centers[i_], &units[i_], &centers[j_], &units[j_]))
+        }));
+        let groups = merge_small(own.len(), &edges, &merge_by_size(own.len(), &edges, &self.cfg), min_size);
+        let mut sizes = vec![0u32; own.len()];
+        for &g in &groups {
+            sizes[g as usize] += 1;
+        }
+        let keep = (0..sizes.len()).max_by_key(|&g| (sizes[g], std::cmp::Reverse(g))).unwrap_or(0);
+        let mut ids = vec![NONE; own.len()];
+        ids[keep] = id;
+        let mut created = Vec::new();
+        for (&(b, local, _), &g) in own.iter().zip(&groups) {
+            if ids[g as usize] == NONE {
+                ids[g as usize] = self.new_segment();
+                created.push(ids[g as usize]);
+            }
+            let to = ids[g as usize];
+            if to == id {
+                continue;
+            }
+            let (p, n) = self.blocks[b as usize].set_segment(local, to);
+            let f = &mut self.segments[id as usize];
+            f.stats.remove(&p, &n);
+            f.count_in(b, -1);
+            let t = &mut self.segments[to as usize];
+            t.stats.add(&p, &n);
+            t.count_in(b, 1);
+        }
+        created
     }
 
     fn block_slot(&mut self, key: BlockKey) -> u32 {
@@ -975,6 +1035,18 @@ impl IncrementalQpos {
             self.segments[target as usize].stats.merge(&moved.stats);
         }
 
+        // 4b. Segments that grew far beyond the expected size (small groups keep joining
+        //     them when updates are frequent) are split as batch QPOS would group them.
+        let split_above = SPLIT_FACTOR * self.cfg.expected_size;
+        let mut large: Vec<u32> =
+            before.ids().filter(|&id| self.stats(id).is_some_and(|s| s.count as f64 > split_above)).collect();
+        large.sort_unstable();
+        for id in large {
+            touch(&mut before, &self.segments, id);
+            let pieces = self.split(id, min_size);
+            created.extend(pieces);
+        }
+
         // 5. Boundary clean-up on the touched segments, as in batch QPOS: elements of
         //    segments of at least the expected size move to the bordering segment (or stay)
         //    by the lowest cost, judged against the statistics before the moves.
@@ -1160,6 +1232,65 @@ mod tests {
         b.sort_unstable();
         b.dedup();
         b
+    }
+
+    #[test]
+    fn segments_fed_a_strip_at_a_time_are_split_near_the_expected_size() {
+        // A 16-voxel-wide floor revealed one column per update: each column is too small
+        // to be a segment of its own and joins one beside it, which would grow without
+        // bound; segments above twice the expected size are split. The normals are a
+        // little noisy, as a map's are (on an exactly flat floor all edges weigh the same,
+        // and the size-driven merges sweep the floor into one piece of about twice the
+        // expected size, as batch QPOS would).
+        let normal = |v: &Voxel| {
+            let h = (v[0] * 7919 + v[1] * 104729).rem_euclid(1000) as f32 / 1000.0;
+            [0.05 * (std::f32::consts::TAU * h).cos(), 0.05 * (std::f32::consts::TAU * h).sin(), 1.0]
+        };
+        let cfg = QposConfig::default();
+        let mut q = IncrementalQpos::new(cfg.clone(), 9.0).unwrap();
+        let mut members: FxHashMap<u32, Vec<Voxel>> = FxHashMap::default();
+        let mut splits = 0;
+        for x in 0..64 {
+            // All voxels of the blocks of column x (blocks are 8 voxels wide).
+            let (v, c, _) = plane(x / 8 * 8..x + 1);
+            let n: Vec<[f32; 3]> = v.iter().map(normal).collect();
+            let ch = q.update(&blocks_of(&v), &v, &c, &n).unwrap();
+            let mut now: FxHashMap<u32, Vec<Voxel>> = FxHashMap::default();
+            for (v, id) in q.assignments(true) {
+                now.entry(id).or_default().push(v);
+            }
+            let max = now.values().map(Vec::len).max().unwrap();
+            // (Unsplit, the first segment reaches 192 voxels by column 11 and keeps growing.)
+            assert!(max as f64 <= 2.5 * cfg.expected_size, "column {x}: a segment of {max}");
+            // A split keeps the id on its largest piece and reports the others as created.
+            let mut created: Vec<u32> = now.keys().filter(|id| !members.contains_key(id)).copied().collect();
+            created.sort_unstable();
+            assert_eq!(ch.created, created);
+            let mut changed: Vec<u32> =
+                now.iter().filter(|(id, m)| members.get(id).is_some_and(|old| old != *m)).map(|(id, _)| *id).collect();
+            changed.sort_unstable();
+            assert_eq!(ch.changed, changed);
+            assert!(ch.removed.is_empty());
+            for (id, m) in &now {
+                let mut fresh = SegmentStats::default();
+                for v in m {
+                    fresh.add(&wide(&[v[0] as f32 * 0.02, v[1] as f32 * 0.02, 0.0]), &wide(&normal(v)));
+                }
+                assert!(fresh.approx_eq(q.stats(*id).unwrap(), 1e-9), "segment {id}");
+            }
+            splits += now.iter().filter(|(id, m)| members.get(id).is_some_and(|old| m.len() < old.len())).count();
+            members = now;
+        }
+        assert!(splits > 0);
+        // The floor (1024 voxels) ends in fewer segments than batch QPOS makes (9 against
+        // 15: each piece grows again up to the split size), but in the same range.
+        let (v, c, _) = plane(0..64);
+        let n: Vec<[f32; 3]> = v.iter().map(normal).collect();
+        let wide_all = |xs: &[[f32; 3]]| xs.iter().map(wide).collect::<Vec<_>>();
+        let graph = super::super::Graph::from_voxels(&v, &wide_all(&c), &wide_all(&n), 26).unwrap();
+        let batch = super::super::qpos::segment(&graph, &cfg).unwrap();
+        let batch_count = *batch.iter().max().unwrap() as usize + 1;
+        assert!(members.len() as f64 >= 0.5 * batch_count as f64, "{} segments, batch {batch_count}", members.len());
     }
 
     #[test]

@@ -179,7 +179,12 @@ fn adjacency(graph: &Graph) -> (Vec<u32>, Vec<u32>) {
     (degree, list)
 }
 
-fn merge_small(elements: usize, sorted_edges: &[(u32, u32, f64)], labels: &[u32], min_size: u32) -> Vec<u32> {
+pub(super) fn merge_small(
+    elements: usize,
+    sorted_edges: &[(u32, u32, f64)],
+    labels: &[u32],
+    min_size: u32,
+) -> Vec<u32> {
     // Start from the current segments as sets, then absorb the small ones across the cheapest edges.
     let mut uf = UnionFind::new(elements);
     let mut first = vec![u32::MAX; labels.iter().max().map_or(0, |&m| m as usize + 1)];
