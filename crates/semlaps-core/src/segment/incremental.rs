@@ -681,19 +681,22 @@ impl IncrementalQpos {
                 ids[g as usize] = self.new_segment();
                 created.push(ids[g as usize]);
             }
-            let to = ids[g as usize];
-            if to == id {
-                continue;
+            if ids[g as usize] != id {
+                self.move_element(b, local, id, ids[g as usize]);
             }
-            let (p, n) = self.blocks[b as usize].set_segment(local, to);
-            let f = &mut self.segments[id as usize];
-            f.stats.remove(&p, &n);
-            f.count_in(b, -1);
-            let t = &mut self.segments[to as usize];
-            t.stats.add(&p, &n);
-            t.count_in(b, 1);
         }
         created
+    }
+
+    /// Moves element (block `b`, voxel `local`) from segment `from` to segment `to`.
+    fn move_element(&mut self, b: u32, local: u16, from: u32, to: u32) {
+        let (p, n) = self.blocks[b as usize].set_segment(local, to);
+        let f = &mut self.segments[from as usize];
+        f.stats.remove(&p, &n);
+        f.count_in(b, -1);
+        let t = &mut self.segments[to as usize];
+        t.stats.add(&p, &n);
+        t.count_in(b, 1);
     }
 
     fn block_slot(&mut self, key: BlockKey) -> u32 {
@@ -1101,13 +1104,7 @@ impl IncrementalQpos {
             for (b, local, from, to) in moves {
                 touch(&mut before, &self.segments, from);
                 touch(&mut before, &self.segments, to);
-                let (p, n) = self.blocks[b as usize].set_segment(local, to);
-                let f = &mut self.segments[from as usize];
-                f.stats.remove(&p, &n);
-                f.count_in(b, -1);
-                let t = &mut self.segments[to as usize];
-                t.stats.add(&p, &n);
-                t.count_in(b, 1);
+                self.move_element(b, local, from, to);
             }
         }
 
