@@ -4,7 +4,7 @@ room mesh of about 100k vertices and on a Kinect-noise voxel map, with their qua
 pipeline calls it (`update_map`: reading the changed surface from the map included).
 With `--cadence`, also how incremental QPOS compares with batch QPOS on the final map
 when it updates every frame, every 5th or every 10th (every frame integrated; a few
-minutes).
+minutes): segments, the largest segment, and USE and OSE as ratios to batch.
 
     python benches/qpos.py [--cadence]      (after `maturin develop --release`)
 """
@@ -56,10 +56,11 @@ CADENCE_SEQUENCES = ((7, None, 200), (3, None, 200), (11, "living", 121), (5, "o
 
 def cadence() -> None:
     """Incremental QPOS updated every k-th frame (and on the last) against batch QPOS on the
-    final map: segments, and USE and OSE as ratios to batch (1.00: as good as batch)."""
+    final map: segments, the largest segment's size, and USE and OSE as ratios to batch
+    (1.00: as good as batch)."""
     print(f"\nincremental / batch QPOS on the final map, by update cadence ({', '.join(map(str, CADENCES))} frames)")
-    head = f"{'sequence':22s} {'batch: segs':>11s} {'USE%':>6s} {'OSE%':>6s}"
-    print(head + "".join(f" | every {k:2d}: {'segs':>5s} {'USE':>5s} {'OSE':>5s}" for k in CADENCES))
+    head = f"{'sequence':22s} {'batch: segs':>11s} {'max':>4s} {'USE%':>6s} {'OSE%':>6s}"
+    print(head + "".join(f" | every {k:2d}: {'segs':>5s} {'max':>4s} {'USE':>5s} {'OSE':>5s}" for k in CADENCES))
     for seed, kind, frames in CADENCE_SEQUENCES:
         kw = {} if kind is None else {"kind": kind}
         seq = SyntheticSequence(seed=seed, frames=frames, width=320, height=240, sensor="kinect", **kw)
@@ -74,15 +75,23 @@ def cadence() -> None:
                     run.update_map(vmap, read_up_to[k], min_weight=2.0)
                     read_up_to[k] = vmap.revision
         s, truth, classes = surface_truth(vmap, seq)
-        batch = _core.segmentation_metrics(_core.qpos_voxels(s["voxels"], s["centers"], s["normals"]), truth, classes)
+        batch_seg = _core.qpos_voxels(s["voxels"], s["centers"], s["normals"])
+        batch = _core.segmentation_metrics(batch_seg, truth, classes)
         order = np.lexsort(s["voxels"].T[::-1])
         name = f"seed {seed} {kind or 'default'}"
-        line = f"{name:22s} {batch['segments']:11d} {100 * batch['use']:6.1f} {100 * batch['ose']:6.2f}"
+        line = f"{name:22s} {batch['segments']:11d} {largest(batch_seg):4d}"
+        line += f" {100 * batch['use']:6.1f} {100 * batch['ose']:6.2f}"
         for k in CADENCES:
             _, seg = runs[k].assignments()
             m = _core.segmentation_metrics(seg, truth[order], classes[order])
-            line += f" | {'':9s} {m['segments']:5d} {m['use'] / batch['use']:5.2f} {m['ose'] / batch['ose']:5.2f}"
+            line += f" | {'':9s} {m['segments']:5d} {largest(seg):4d}"
+            line += f" {m['use'] / batch['use']:5.2f} {m['ose'] / batch['ose']:5.2f}"
         print(line)
+
+
+def largest(segments: np.ndarray) -> int:
+    """Elements of the largest segment."""
+    return int(np.unique(segments, return_counts=True)[1].max())
 
 
 def main() -> None:
