@@ -43,7 +43,7 @@ const NORMAL_TOLERANCE_COS: f64 = 0.9994;
 const NONE: u32 = u32::MAX;
 /// Touched segments larger than this many times the expected size are split. (Updated on
 /// every frame, a synthetic room's largest segments reached 8 to 13 times the expected
-/// size, against 2.5 for batch QPOS; splitting at 1.5 or 1.75 times raised OSE.)
+/// size, against 2.4 to 2.9 for batch QPOS; splitting at 1.5 or 1.75 times raised OSE.)
 const SPLIT_FACTOR: f64 = 2.0;
 const EMPTY_SLOT: u16 = u16::MAX;
 
