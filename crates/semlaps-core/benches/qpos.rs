@@ -17,10 +17,10 @@ type Update = (Vec<[i32; 3]>, Vec<[i64; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 /// The QPOS inputs of every key-frame of a walk (as lists for `update`, and as the
 /// pipeline reads them from the map), and the time the pipeline's call (`update_from_map`:
-/// the changed region's surface read from the map, then the update) took on each, in
-/// sequence: between two key-frames the map integrates the frames in between, which
+/// the changed region's surface read from the map, then the update; timed apart) took on
+/// each, in sequence: between two key-frames the map integrates the frames in between, which
 /// leaves QPOS's memory out of the caches.
-fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSurface>, Vec<f64>) {
+fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSurface>, Vec<[f64; 3]>) {
     let scene = Scene::generate(7, &SceneConfig::default());
     let k = Intrinsics::scannet_like(320, 240);
     let poses = trajectory::walk(&scene, frames, &Default::default());
@@ -34,12 +34,17 @@ fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSu
         let depth: Vec<f32> = mm.iter().map(|&d| d as f32 / 1000.0).collect();
         map.integrate(&depth, Some(&r.color), &k, pose).unwrap();
         if i % key_every == 0 {
+            // Timed first, as the pipeline calls it: the surface is read from a map
+            // whose caches hold the integration's last frame, not this region.
+            let t = Instant::now();
+            let surface = MapSurface::read(&map, since, 2.0).unwrap();
+            let read = t.elapsed().as_secs_f64() * 1e3;
+            q.update_from_surface(&surface).unwrap();
+            let total = t.elapsed().as_secs_f64() * 1e3;
+            ms.push([read, total - read, total]);
+            surfaces.push(surface);
             let blocks = map.changed_blocks_and_neighbours(since);
             let s = map.surface_in(2.0, &blocks);
-            surfaces.push(MapSurface::read(&map, since, 2.0).unwrap());
-            let t = Instant::now();
-            q.update_from_map(&map, since, 2.0).unwrap();
-            ms.push(t.elapsed().as_secs_f64() * 1e3);
             since = map.revision();
             out.push((blocks, s.voxels, s.centers, s.normals));
         }
@@ -48,7 +53,7 @@ fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSu
 }
 
 fn bench_incremental(c: &mut Criterion) {
-    let (updates, surfaces, mut in_sequence) = key_frame_updates(300, 10);
+    let (updates, surfaces, in_sequence) = key_frame_updates(300, 10);
     // Replay the first half, then time each later key-frame from the state just before it.
     let half = updates.len() / 2;
     let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
@@ -60,15 +65,21 @@ fn bench_incremental(c: &mut Criterion) {
         q.update(b, v, p, n).unwrap();
     }
     let voxels: usize = updates[half..].iter().map(|u| u.1.len()).sum::<usize>() / (updates.len() - half);
-    let later = &mut in_sequence[half..];
-    later.sort_by(f64::total_cmp);
+    let median = |part: usize| {
+        let mut later: Vec<f64> = in_sequence[half..].iter().map(|t| t[part]).collect();
+        later.sort_by(f64::total_cmp);
+        later[later.len() / 2]
+    };
     println!(
         "incremental: {} key-frames timed, {} surface voxels of changed blocks per key-frame, {} segments at the end; \
-         update_from_map in sequence (frames integrated in between, as in the pipeline): median {:.2} ms",
+         update_from_map in sequence (frames integrated in between, as in the pipeline), median: {:.2} ms, \
+         of which reading the surface {:.2} ms and the update {:.2} ms",
         updates.len() - half,
         voxels,
         q.segment_count(),
-        later[later.len() / 2]
+        median(2),
+        median(0),
+        median(1)
     );
     // Each iteration times one later key-frame's update from a copy of the state before it.
     let replay = |iters: u64, update: &dyn Fn(&mut IncrementalQpos, usize)| {
