@@ -1070,8 +1070,14 @@ impl IncrementalQpos {
                 cleaned[id as usize] = true;
                 blocks.extend(self.segments[id as usize].blocks.iter().map(|b| b.0));
             }
-            blocks.sort_unstable_by_key(|&b| self.blocks[b as usize].key);
+            // Each block once, then in key order: deduplicated by slot first, and the keys
+            // (which sit in the blocks, far apart in memory) read once each, not at every
+            // comparison of the sort (that was a twentieth of an update).
+            blocks.sort_unstable();
             blocks.dedup();
+            let mut keyed: Vec<(BlockKey, u32)> = blocks.iter().map(|&b| (self.blocks[b as usize].key, b)).collect();
+            keyed.sort_unstable();
+            let blocks: Vec<u32> = keyed.into_iter().map(|(_, b)| b).collect();
             let moves: Vec<(u32, u16, u32, u32)> = blocks
                 .par_iter()
                 .flat_map_iter(|&b| {
