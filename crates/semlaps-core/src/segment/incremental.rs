@@ -436,24 +436,40 @@ fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
     }
 }
 
-/// The positions of `voxels` (distinct) in ascending (x, y, z) order. Sorted as one
-/// integer per voxel where the coordinates allow (within 2^20 voxels of the origin, 20 km
-/// at 2 cm): sorting the coordinate triples was a tenth of an update.
+/// The positions of `voxels` (distinct) in ascending (x, y, z) order. Where the
+/// coordinates' spans and the count fit in 63 bits (a room, at any place: each span
+/// takes the bits it needs), each voxel is one integer holding its offsets from the
+/// smallest coordinates and its position: sorting coordinate triples was a tenth of an
+/// update, and sorting (key, position) pairs half of what this takes.
 fn in_voxel_order(voxels: &[Voxel]) -> Vec<usize> {
-    const HALF: i64 = 1 << 20;
-    let packed = |v: &Voxel| {
-        let [x, y, z] = v.map(|c| (c + HALF) as u64);
-        (x << 42) | (y << 21) | z
-    };
-    if voxels.iter().flatten().all(|c| (-HALF..HALF).contains(c)) {
-        let mut keyed: Vec<(u64, u32)> = voxels.iter().enumerate().map(|(k, v)| (packed(v), k as u32)).collect();
-        keyed.sort_unstable();
-        keyed.into_iter().map(|(_, k)| k as usize).collect()
-    } else {
+    let bits = |n: u64| u64::BITS - n.leading_zeros();
+    let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+    for v in voxels {
+        for a in 0..3 {
+            lo[a] = lo[a].min(v[a]);
+            hi[a] = hi[a].max(v[a]);
+        }
+    }
+    let spans: [u32; 3] = std::array::from_fn(|a| bits(hi[a].abs_diff(lo[a])));
+    let index_bits = bits(voxels.len() as u64);
+    if voxels.is_empty() || spans.iter().sum::<u32>() + index_bits >= 64 {
         let mut order: Vec<usize> = (0..voxels.len()).collect();
         order.sort_unstable_by_key(|&k| voxels[k]);
-        order
+        return order;
     }
+    let (shift_z, shift_y) = (index_bits, index_bits + spans[2]);
+    let shift_x = shift_y + spans[1];
+    let mut keyed: Vec<u64> = voxels
+        .iter()
+        .enumerate()
+        .map(|(k, v)| {
+            let d = |a: usize| v[a].abs_diff(lo[a]);
+            (d(0) << shift_x) | (d(1) << shift_y) | (d(2) << shift_z) | k as u64
+        })
+        .collect();
+    keyed.sort_unstable();
+    let mask = (1u64 << index_bits) - 1;
+    keyed.into_iter().map(|key| (key & mask) as usize).collect()
 }
 
 /// Slot of the empty block that stands for every block not (yet) holding elements, so
@@ -1444,20 +1460,21 @@ mod storage_tests {
     #[test]
     fn voxel_order_is_the_order_of_the_coordinates() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        for far in [false, true] {
-            // Negative and positive coordinates, and (second case) some beyond the packed range.
-            let span = if far { 1i64 << 30 } else { 1 << 19 };
+        // Negative and positive coordinates around the origin and far from it (packed as
+        // offsets), and spans too wide to pack with the count (sorted as triples).
+        for (offset, span) in [(0i64, 40i64), (1 << 40, 40), (-(1 << 50), 1 << 12), (0, 1 << 19), (7, 1 << 30)] {
             let mut voxels: BTreeSet<Voxel> = BTreeSet::new();
             while voxels.len() < 3000 {
-                let near = [0; 3].map(|_| rng.random_range(-40..40i64));
-                voxels.insert(if rng.random_bool(0.1) { [0; 3].map(|_| rng.random_range(-span..span)) } else { near });
+                let near = [0; 3].map(|_| offset + rng.random_range(-40..40i64));
+                let wide = [0; 3].map(|_| offset + rng.random_range(-span..span));
+                voxels.insert(if rng.random_bool(0.1) { wide } else { near });
             }
             let mut voxels: Vec<Voxel> = voxels.into_iter().collect();
             let sorted = voxels.clone();
             voxels.reverse();
             voxels.swap(0, 1500);
             let order = in_voxel_order(&voxels);
-            assert_eq!(order.iter().map(|&k| voxels[k]).collect::<Vec<_>>(), sorted, "far: {far}");
+            assert_eq!(order.iter().map(|&k| voxels[k]).collect::<Vec<_>>(), sorted, "offset {offset}, span {span}");
         }
     }
 
