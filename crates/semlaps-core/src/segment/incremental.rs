@@ -440,7 +440,7 @@ fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
 /// coordinates' spans and the count fit in 63 bits (a room, at any place: each span
 /// takes the bits it needs), each voxel is one integer holding its offsets from the
 /// smallest coordinates and its position: sorting coordinate triples was a tenth of an
-/// update, and sorting (key, position) pairs half of what this takes.
+/// update, and sorting (key, position) pairs took 1.75 times as long as this.
 fn in_voxel_order(voxels: &[Voxel]) -> Vec<usize> {
     let bits = |n: u64| u64::BITS - n.leading_zeros();
     let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
