@@ -1,7 +1,8 @@
 """Over-segmentation bench: batch QPOS (both merge rules), Felzenszwalb and supervoxels on a synthetic
 room mesh of about 100k vertices and on a Kinect-noise voxel map, with their quality
 (USE, OSE) against the instance ground truth, and incremental QPOS per key-frame as the
-pipeline calls it (`update_map`: reading the changed surface from the map included).
+pipeline calls it (`update_map`: reading the changed surface from the map included), on
+a map integrating every frame with key-frames every 10th.
 With `--cadence`, also how incremental QPOS compares with batch QPOS on the final map
 when it updates every frame, every 5th or every 10th (every frame integrated; a few
 minutes): segments, the largest segment, and USE and OSE as ratios to batch.
@@ -127,7 +128,10 @@ def main() -> None:
         per_frame.append(time.perf_counter() - t)
     s, truth, classes = surface_truth(vmap, seq)
     voxels = (s["voxels"], s["centers"], s["normals"])
-    print(f"\nvoxel map (Kinect noise, 31 key-frames): {len(s['voxels'])} surface voxels")
+    print(
+        f"\nvoxel map (Kinect noise; 31 of 121 frames integrated, QPOS updated after each): "
+        f"{len(s['voxels'])} surface voxels"
+    )
     print(header)
     for rule in ("global", "local"):
         seg, ms = timed(lambda rule=rule: _core.qpos_voxels(*voxels, merge_rule=rule))
@@ -144,8 +148,33 @@ def main() -> None:
         statistics.median(per_frame) * 1000.0,
         _core.segmentation_metrics(seg, truth[order], classes[order]),
     )
+    in_sequence()
     if args.cadence:
         cadence()
+
+
+def in_sequence(seed: int = 7, frames: int = 300, key_every: int = 10) -> None:
+    """Incremental QPOS as the pipeline runs it: every frame integrated, `update_map` (the
+    changed region's surface read from the map, then the update) on every 10th. The caches
+    then hold the integration's frames, not QPOS's state, unlike the criterion bench's
+    repeated runs of one key-frame."""
+    seq = SyntheticSequence(seed=seed, frames=frames, width=320, height=240, sensor="kinect")
+    vmap, inc, per_key, since = _core.VoxelMap(), _core.IncrementalQpos(), [], 0
+    for i in range(len(seq)):
+        fr = seq[i]
+        vmap.integrate(fr.depth, fr.intrinsics, fr.pose, fr.color)
+        if i % key_every == 0:
+            t = time.perf_counter()
+            inc.update_map(vmap, since, min_weight=2.0)
+            per_key.append((time.perf_counter() - t) * 1000.0)
+            since = vmap.revision
+    later = per_key[len(per_key) // 2 :]
+    print(
+        f"\nincremental QPOS in sequence (seed {seed}, {frames} frames, all integrated, update_map on every "
+        f"{key_every}th; {inc.segment_count} segments at the end): median {statistics.median(per_key):.1f} ms per "
+        f"key-frame, {statistics.median(later):.1f} over the second half (the room mapped), "
+        f"{sum(per_key) / frames:.2f} ms per frame on average"
+    )
 
 
 if __name__ == "__main__":
