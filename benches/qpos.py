@@ -1,8 +1,9 @@
 """Over-segmentation bench: batch QPOS (both merge rules), Felzenszwalb and supervoxels on a synthetic
 room mesh of about 100k vertices and on a Kinect-noise voxel map, with their quality
 (USE, OSE) against the instance ground truth, and incremental QPOS per key-frame as the
-pipeline calls it (`update_map`: reading the changed surface from the map included), on
-a map integrating every frame with key-frames every 10th.
+pipeline calls it (`update_map`: reading the changed surface from the map included): after
+each of the voxel map's integrated frames, and on a 300-frame walk that integrates every
+frame with key-frames every 10th.
 With `--cadence`, also how incremental QPOS compares with batch QPOS on the final map
 when it updates every frame, every 5th or every 10th (every frame integrated; a few
 minutes): segments, the largest segment, and USE and OSE as ratios to batch.
@@ -155,7 +156,7 @@ def main() -> None:
 
 def in_sequence(seed: int = 7, frames: int = 300, key_every: int = 10) -> None:
     """Incremental QPOS as the pipeline runs it: every frame integrated, `update_map` (the
-    changed region's surface read from the map, then the update) on every 10th. The caches
+    changed region's surface read from the map, then the update) on every `key_every`-th. The caches
     then hold the integration's frames, not QPOS's state, unlike the criterion bench's
     repeated runs of one key-frame."""
     seq = SyntheticSequence(seed=seed, frames=frames, width=320, height=240, sensor="kinect")
