@@ -310,9 +310,17 @@ pub struct VoxelMap {
     /// rather than in them: every key-frame asks it of thousands of blocks, and a field of
     /// a 10 KB block out of the caches cost a miss per block.
     revisions: Vec<u64>,
+    /// The slots of the blocks across each block's six faces (-x, +x, -y, +y, -z, +z;
+    /// NO_BLOCK where none is allocated), kept as blocks are added: every key-frame's
+    /// surface read asks them of every changed block, and looking them up by key made
+    /// finding the changed region a fifth of the read.
+    faces: Vec<[u32; 6]>,
     frames: u64,
     revision: u64,
 }
+
+/// A face without an allocated block across it, in `VoxelMap::faces`.
+const NO_BLOCK: u32 = u32::MAX;
 
 impl VoxelMap {
     pub fn new(config: MapConfig) -> Result<Self> {
@@ -325,6 +333,7 @@ impl VoxelMap {
             keys: Vec::new(),
             blocks: Vec::new(),
             revisions: Vec::new(),
+            faces: Vec::new(),
             frames: 0,
             revision: 0,
         })
@@ -374,27 +383,49 @@ impl VoxelMap {
     /// change, the layer of voxels on that face. Nothing else of such a block can have
     /// changed: the surface test and the normals read only a voxel's six face neighbours.
     pub fn changed_region(&self, revision: u64) -> Vec<(BlockKey, VoxelMask)> {
-        let mut region: Vec<Option<VoxelMask>> = vec![None; self.blocks.len()];
+        self.changed_region_slots(revision).into_iter().map(|(i, m)| (self.keys[i as usize], m)).collect()
+    }
+
+    /// `changed_region` by block slot (still in key order): what the surface read takes,
+    /// without a lookup per block.
+    pub(crate) fn changed_region_slots(&self, revision: u64) -> Vec<(u32, VoxelMask)> {
+        // Masks only for the blocks in the region: `at` gives each block's place in `masks`.
+        let mut at = vec![NO_BLOCK; self.blocks.len()];
+        let mut masks: Vec<(u32, VoxelMask)> = Vec::new();
+        let mut mask_of = |j: usize, masks: &mut Vec<(u32, VoxelMask)>| -> usize {
+            if at[j] == NO_BLOCK {
+                at[j] = masks.len() as u32;
+                masks.push((j as u32, [0; BLOCK_VOXELS / 64]));
+            }
+            at[j] as usize
+        };
         for (i, &changed) in self.revisions.iter().enumerate() {
             if changed <= revision {
                 continue;
             }
-            region[i] = Some(ALL_VOXELS);
-            let k = self.keys[i];
-            for face in 0..6 {
-                if let Some(&j) = self.index.get(&face_neighbour(k, face)) {
+            let m = mask_of(i, &mut masks);
+            masks[m].1 = ALL_VOXELS;
+            for (face, &j) in self.faces[i].iter().enumerate() {
+                if j != NO_BLOCK {
                     // Block i lies across the opposite face of block j.
-                    let mask = region[j as usize].get_or_insert([0; BLOCK_VOXELS / 64]);
-                    for (m, layer) in mask.iter_mut().zip(&FACE_LAYERS[face ^ 1]) {
-                        *m |= layer;
+                    let m = mask_of(j as usize, &mut masks);
+                    for (w, layer) in masks[m].1.iter_mut().zip(&FACE_LAYERS[face ^ 1]) {
+                        *w |= layer;
                     }
                 }
             }
         }
-        let mut out: Vec<(BlockKey, VoxelMask)> =
-            region.into_iter().enumerate().filter_map(|(i, m)| m.map(|m| (self.keys[i], m))).collect();
-        out.sort_unstable_by_key(|e| e.0);
-        out
+        // By key: sorting (key, place) pairs moves less than sorting the masks.
+        let mut order: Vec<(BlockKey, u32)> =
+            masks.iter().enumerate().map(|(k, &(j, _))| (self.keys[j as usize], k as u32)).collect();
+        order.sort_unstable();
+        order.into_iter().map(|(_, k)| masks[k as usize]).collect()
+    }
+
+    /// The blocks across the six faces of block slot `i` (-x, +x, -y, +y, -z, +z).
+    #[inline]
+    pub(crate) fn face_blocks(&self, i: usize) -> [Option<&Block>; 6] {
+        self.faces[i].map(|j| (j != NO_BLOCK).then(|| &*self.blocks[j as usize]))
     }
 
     /// Block key and voxel index of global voxel `v`.
@@ -424,10 +455,19 @@ impl VoxelMap {
 
     /// Adds `block` at `key` (not yet in the map), last changed at `revision`.
     fn push_block(&mut self, key: BlockKey, block: Box<Block>, revision: u64) {
-        self.index.insert(key, self.blocks.len() as u32);
+        let slot = self.blocks.len() as u32;
+        let mut faces = [NO_BLOCK; 6];
+        for (face, across) in faces.iter_mut().enumerate() {
+            if let Some(&j) = self.index.get(&face_neighbour(key, face)) {
+                *across = j;
+                self.faces[j as usize][face ^ 1] = slot; // the new block lies across j's opposite face
+            }
+        }
+        self.index.insert(key, slot);
         self.keys.push(key);
         self.blocks.push(block);
         self.revisions.push(revision);
+        self.faces.push(faces);
     }
 
     /// (tsdf, weight) of the voxel with global integer coordinates `v`, if allocated.

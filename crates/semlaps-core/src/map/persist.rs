@@ -239,6 +239,26 @@ mod tests {
     }
 
     #[test]
+    fn face_slots_name_the_blocks_across_each_face_as_blocks_appear_and_after_a_load() {
+        let k = Intrinsics::scannet_like(40, 30);
+        let mut map = sample_map();
+        let depth: Vec<f32> = (0..1200).map(|i| 0.8 + 0.01 * (i % 40) as f32).collect();
+        map.integrate(&depth, None, &k, &Isometry3::translation(0.2, 0.1, 0.0)).unwrap();
+        let back = decode(&encode(&map)).unwrap();
+        for m in [&map, &back] {
+            let mut linked = 0;
+            for (i, key) in m.keys.iter().enumerate() {
+                for face in 0..6 {
+                    let want = m.index.get(&crate::map::face_neighbour(*key, face)).copied();
+                    assert_eq!(m.faces[i][face], want.unwrap_or(u32::MAX), "block {key:?}, face {face}");
+                    linked += want.is_some() as usize;
+                }
+            }
+            assert!(linked > m.block_count(), "{linked} links among {} blocks", m.block_count());
+        }
+    }
+
+    #[test]
     fn truncated_or_altered_files_are_refused() {
         let bytes = encode(&sample_map());
         for cut in [0, 10, bytes.len() / 2, bytes.len() - 1] {

@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{face_neighbour, Block, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE};
+use super::{Block, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE};
 
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
@@ -84,6 +84,11 @@ impl VoxelMap {
         self.block_surfaces_of(min_weight, blocks)
     }
 
+    /// `block_surfaces_in_region` over a region by block slot (`changed_region_slots`).
+    pub(crate) fn block_surfaces_in_slots(&self, min_weight: f32, region: &[(u32, VoxelMask)]) -> Vec<BlockSurface> {
+        self.block_surfaces_of(min_weight, region.iter().map(|(i, m)| (*i as usize, m)).collect())
+    }
+
     fn block_surfaces_of(&self, min_weight: f32, blocks: Vec<(usize, &VoxelMask)>) -> Vec<BlockSurface> {
         blocks
             .into_par_iter()
@@ -104,7 +109,7 @@ impl VoxelMap {
     /// those `mask` selects, in voxel index order.
     fn scan_block(&self, bi: usize, min_weight: f32, mask: &VoxelMask, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
         let (key, block) = (self.keys[bi], &self.blocks[bi]);
-        let faces: [Option<&Block>; 6] = std::array::from_fn(|f| self.block(&face_neighbour(key, f)));
+        let faces = self.face_blocks(bi);
         let s = BLOCK_SIDE as i64;
         // The candidates (observed, near zero) from the block's mask, which integration
         // keeps: reading the whole distance field was a third of the scan.

@@ -314,10 +314,10 @@ impl MapSurface {
         if !(min_weight.is_finite() && min_weight >= 0.0) {
             return Err(Error::invalid(format!("min_weight must be a non-negative number, got {min_weight}")));
         }
-        let region = map.changed_region(since);
+        let region = map.changed_region_slots(since);
         // Every block listed is allocated in the map, so each comes back, and the map's
         // surface is valid input (finite, in voxel order, each voxel once).
-        let blocks = map.block_surfaces_in_region(min_weight, &region);
+        let blocks = map.block_surfaces_in_slots(min_weight, &region);
         Ok(MapSurface { blocks, regions: region.into_iter().map(|r| r.1).collect() })
     }
 }
