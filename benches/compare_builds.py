@@ -5,8 +5,9 @@ moments of a shared, noisy machine. Prints each build's medians, the median of t
 per-step ratios (new / old), and whether the two builds gave the same segments.
 
 Separate runs of one bench on this kind of machine moved by up to 1.5 times within an
-hour; a ratio of interleaved steps resolves about 1 % (a build against a copy of itself
-gives 0.99-1.01).
+hour; the median ratio of interleaved steps moves by about 1.5 % from run to run (a build
+against a copy of itself gave 0.99-1.01), so run it a few times and on two seeds before
+calling a change of a few per cent.
 
     cp python/semlaps/_core.abi3.so /tmp/old.so     (the build to compare against)
     ... change the Rust code, then `maturin develop --release` ...

@@ -108,6 +108,7 @@ impl VoxelMap {
     /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi` among
     /// those `mask` selects, in voxel index order.
     fn scan_block(&self, bi: usize, min_weight: f32, mask: &VoxelMask, mut f: impl FnMut(usize, [i64; 3], [f32; 3])) {
+        let min_weight = observed(min_weight);
         let (key, block) = (self.keys[bi], &self.blocks[bi]);
         let faces = self.face_blocks(bi);
         let s = BLOCK_SIDE as i64;
@@ -210,6 +211,15 @@ impl VoxelMap {
         }
         nb
     }
+}
+
+/// The weight a voxel needs to count as observed, given the caller's `min_weight`: some
+/// weight always. (At `min_weight` 0 a voxel never measured, whose distance is the initial
+/// +1, made a crossing with each negative voxel beside it: 12 % more surface voxels on a
+/// synthetic room.)
+#[inline]
+fn observed(min_weight: f32) -> f32 {
+    min_weight.max(f32::MIN_POSITIVE)
 }
 
 /// The six face neighbours of a voxel: TSDF values (-x, +x, -y, +y, -z, +z) and a bit
@@ -342,6 +352,68 @@ mod tests {
         }
         assert!(kept > 100 && needed > 0, "{kept} blocks kept, {needed} needed the ring");
         assert!(outside > 1000 && inside > 1000, "{outside} surface voxels outside the region, {inside} in it");
+    }
+
+    #[test]
+    fn the_surface_is_the_crossing_rule_applied_voxel_by_voxel() {
+        // A noisy synthetic room seen from a few poses; every allocated voxel is judged by
+        // the rule through global lookups, inside blocks and on their faces alike.
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        let scene = Scene::generate(3, &SceneConfig::default());
+        let k = Intrinsics::scannet_like(80, 60);
+        let mut map = VoxelMap::new(MapConfig::default()).unwrap();
+        for pose in trajectory::walk(&scene, 40, &Default::default()).iter().step_by(8) {
+            let r = render::render(&scene, &k, pose);
+            map.integrate(&r.depth, None, &k, pose).unwrap();
+        }
+        let faces = [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]];
+        for min_weight in [0.0, 2.0] {
+            let measured = |v: [i64; 3]| map.voxel(v).filter(|&(_, w)| w > 0.0 && w >= min_weight).map(|(t, _)| t);
+            let (mut want, mut normals) = (Vec::new(), std::collections::HashMap::new());
+            for key in &map.keys {
+                for i in 0..crate::map::BLOCK_VOXELS {
+                    let v = VoxelMap::voxel_at(*key, i);
+                    let Some(t) = measured(v) else { continue };
+                    let nb: Vec<Option<f32>> =
+                        faces.iter().map(|d| measured([v[0] + d[0], v[1] + d[1], v[2] + d[2]])).collect();
+                    let crossing = nb.iter().flatten().any(|&u| (u < 0.0) != (t < 0.0) && t.abs() <= u.abs());
+                    let g: Option<Vec<f32>> = (0..3)
+                        .map(|a| match (nb[2 * a], nb[2 * a + 1]) {
+                            (Some(lo), Some(hi)) => Some((hi - lo) / 2.0),
+                            (Some(lo), None) => Some(t - lo),
+                            (None, Some(hi)) => Some(hi - t),
+                            (None, None) => None,
+                        })
+                        .collect();
+                    let Some(g) = g else { continue };
+                    let norm = g.iter().map(|x| x * x).sum::<f32>().sqrt();
+                    if crossing && norm > 1e-6 && t.abs() < crate::map::MAX_SURFACE_TSDF {
+                        want.push(v);
+                        normals.insert(v, [g[0] / norm, g[1] / norm, g[2] / norm]);
+                    }
+                }
+            }
+            want.sort_unstable();
+            let surface = map.surface(min_weight, 0);
+            for (v, n) in surface.voxels.iter().zip(&surface.normals) {
+                if let Some(m) = normals.get(v) {
+                    assert!((0..3).all(|a| (n[a] - m[a]).abs() < 1e-6), "normal of {v:?}: {n:?}, by the rule {m:?}");
+                }
+            }
+            let mut got = surface.voxels;
+            got.sort_unstable();
+            assert!(want.len() > 2000, "{} surface voxels", want.len());
+            let extra: Vec<_> = got.iter().filter(|v| want.binary_search(v).is_err()).collect();
+            let missing: Vec<_> = want.iter().filter(|v| got.binary_search(v).is_err()).collect();
+            assert!(
+                extra.is_empty() && missing.is_empty(),
+                "min_weight {min_weight}: {} voxels not by the rule (e.g. {:?}), {} missing (e.g. {:?})",
+                extra.len(),
+                extra.first(),
+                missing.len(),
+                missing.first()
+            );
+        }
     }
 
     #[test]
