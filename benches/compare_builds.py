@@ -34,8 +34,13 @@ def load(alias: str, path: Path) -> ModuleType:
     if not path.is_file():
         raise SystemExit(f"no native module at {path}")
     spec = importlib.util.spec_from_file_location(alias, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    if spec is None:
+        raise SystemExit(f"{path} is not a native module (expected a _core*.so)")
+    try:
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    except ImportError as e:
+        raise SystemExit(f"{path} does not load as semlaps' native module: {e}") from None
     return module
 
 
