@@ -1,5 +1,6 @@
 //! The element graph QPOS and its baselines run on.
 
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use crate::{Error, Result};
@@ -43,9 +44,17 @@ fn sort_by_buckets(items: &mut Vec<(u64, u64)>) {
         out[next[b] as usize] = *e;
         next[b] += 1;
     }
+    // The buckets, sorted on the pool's threads (there are thousands, most tiny).
+    let mut buckets: Vec<&mut [(u64, u64)]> = Vec::with_capacity(1 << BITS);
+    let mut tail = out.as_mut_slice();
     for w in start.windows(2) {
-        out[w[0] as usize..w[1] as usize].sort_unstable();
+        let (bucket, after) = std::mem::take(&mut tail).split_at_mut((w[1] - w[0]) as usize);
+        if bucket.len() > 1 {
+            buckets.push(bucket);
+        }
+        tail = after;
     }
+    buckets.par_iter_mut().with_min_len(64).for_each(|b| b.sort_unstable());
     *items = out;
 }
 
@@ -107,12 +116,30 @@ fn unit_normals(normals: &[[f64; 3]]) -> Vec<[f64; 3]> {
 /// Weighted edges (i, j, w), each pair once, by ascending weight (ties by endpoints:
 /// deterministic).
 pub(crate) fn sort_edges(edges: impl Iterator<Item = (u32, u32, f64)>) -> Vec<(u32, u32, f64)> {
-    // Each pair is listed once, so (weight, endpoints) orders them all, and the weight
-    // comes back from its key bit for bit.
-    let mut keyed: Vec<(u64, u64)> =
-        edges.map(|(i, j, w)| (total_order_key(w), ((i as u64) << 32) | j as u64)).collect();
+    sorted_by_key(edges.map(|(i, j, w)| edge_key(i, j, w)).collect())
+}
+
+/// `sort_edges` of `pairs` weighed by `weight`, on the pool's threads.
+pub(crate) fn sort_pairs_by_weight(
+    pairs: &[(u32, u32)],
+    weight: impl Fn(u32, u32) -> f64 + Sync,
+) -> Vec<(u32, u32, f64)> {
+    sorted_by_key(pairs.par_iter().with_min_len(1024).map(|&(i, j)| edge_key(i, j, weight(i, j))).collect())
+}
+
+/// Each pair is listed once, so (weight, endpoints) orders them all, and the weight
+/// comes back from its key bit for bit.
+fn edge_key(i: u32, j: u32, w: f64) -> (u64, u64) {
+    (total_order_key(w), ((i as u64) << 32) | j as u64)
+}
+
+fn sorted_by_key(mut keyed: Vec<(u64, u64)>) -> Vec<(u32, u32, f64)> {
     sort_by_buckets(&mut keyed);
-    keyed.into_iter().map(|(k, ij)| ((ij >> 32) as u32, ij as u32, from_total_order_key(k))).collect()
+    keyed
+        .into_par_iter()
+        .with_min_len(4096)
+        .map(|(k, ij)| ((ij >> 32) as u32, ij as u32, from_total_order_key(k)))
+        .collect()
 }
 
 impl Graph {

@@ -26,7 +26,7 @@
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
-use super::graph::{edge_weight, sort_edges, unit_normal};
+use super::graph::{edge_weight, sort_edges, sort_pairs_by_weight, unit_normal};
 use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
@@ -436,6 +436,45 @@ fn distinct_segments(ids: &[u32; 26], exclude: u32, out: &mut Vec<u32>) {
     }
 }
 
+/// What the join and grouping steps read of the 26 neighbours of each of a list of new
+/// voxels, found for all of them at once on the pool's threads: for voxel k,
+/// `entries[start[k]..start[k + 1]]` holds the segments of the elements there (once
+/// each) and, with the `NEW_VOXEL` bit set, the positions in the list of the new voxels
+/// there.
+struct Neighbourhoods {
+    start: Vec<u32>,
+    entries: Vec<u32>,
+}
+
+/// Marks a position in the list of new voxels (segment ids stay below it).
+const NEW_VOXEL: u32 = 1 << 31;
+
+impl Neighbourhoods {
+    fn of(&self, k: usize) -> &[u32] {
+        &self.entries[self.start[k] as usize..self.start[k + 1] as usize]
+    }
+
+    /// The new voxels beside voxel `k` (positions in the list).
+    fn new_voxels(&self, k: usize) -> impl Iterator<Item = u32> + '_ {
+        self.of(k).iter().filter(|&&e| e & NEW_VOXEL != 0).map(|&e| e & !NEW_VOXEL)
+    }
+
+    /// The segments beside voxel `k` now, ascending and once each, into `out`: those of
+    /// the elements there before, and `segment_of` each new voxel beside it (NONE: none).
+    fn segments(&self, k: usize, segment_of: impl Fn(u32) -> u32, out: &mut Vec<u32>) {
+        out.clear();
+        for &e in self.of(k) {
+            let id = if e & NEW_VOXEL != 0 { segment_of(e & !NEW_VOXEL) } else { e };
+            if id != NONE && !out.contains(&id) {
+                out.push(id);
+            }
+        }
+        if out.len() > 1 {
+            out.sort_unstable();
+        }
+    }
+}
+
 /// The positions of `voxels` (distinct) in ascending (x, y, z) order. Where the
 /// coordinates' spans and the count fit in 63 bits (a room, at any place: each span
 /// takes the bits it needs), each voxel is one integer holding its offsets from the
@@ -631,19 +670,61 @@ impl IncrementalQpos {
         distinct_segments(&self.neighbour_ids(b, local), exclude, out);
     }
 
-    /// The 26-neighbour pairs (i < j) among `voxels` (block, voxel, _), none of which is
-    /// an element yet: found through the block windows, by marking them in their blocks'
-    /// segment arrays for the while (the marks are cleared before returning).
-    fn pairs_among(&mut self, voxels: &[(u32, u16, u32)]) -> Vec<(u32, u32)> {
-        self.pairs_among_marked(voxels, NONE)
+    /// The `Neighbourhoods` of `voxels` (block, voxel, _), none of which is an element
+    /// yet. They are marked in their blocks' segment arrays for the while, so that the
+    /// lookups through the block windows find them too.
+    fn neighbourhoods(&mut self, voxels: &[(u32, u16, u32)]) -> Neighbourhoods {
+        for (k, &(b, l, _)) in voxels.iter().enumerate() {
+            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], NONE);
+            self.blocks[b as usize].segment[l as usize] = NEW_VOXEL | k as u32;
+        }
+        let this = &*self;
+        let parts: Vec<(Vec<u32>, Vec<u32>)> = voxels
+            .par_chunks(256)
+            .map(|chunk| {
+                let (mut counts, mut entries) = (Vec::with_capacity(chunk.len()), Vec::with_capacity(chunk.len() * 12));
+                for &(b, l, _) in chunk {
+                    let ids = this.neighbour_ids(b, l);
+                    let before = entries.len();
+                    let mut found = 0u32;
+                    for (n, &id) in ids.iter().enumerate() {
+                        found |= u32::from(id != NONE) << n;
+                    }
+                    while found != 0 {
+                        let id = ids[found.trailing_zeros() as usize];
+                        found &= found - 1;
+                        // New voxels are distinct; a segment is listed once.
+                        if id & NEW_VOXEL != 0 || !entries[before..].contains(&id) {
+                            entries.push(id);
+                        }
+                    }
+                    counts.push((entries.len() - before) as u32);
+                }
+                (counts, entries)
+            })
+            .collect();
+        for &(b, l, _) in voxels {
+            self.blocks[b as usize].segment[l as usize] = NONE;
+        }
+        let mut start = Vec::with_capacity(voxels.len() + 1);
+        start.push(0u32);
+        let mut entries = Vec::with_capacity(parts.iter().map(|p| p.1.len()).sum());
+        for (counts, part) in parts {
+            for c in counts {
+                start.push(start.last().unwrap() + c);
+            }
+            entries.extend(part);
+        }
+        Neighbourhoods { start, entries }
     }
 
-    /// `pairs_among` for voxels whose segment array entry is `now` (NONE, or the segment
-    /// they all belong to), which it is again on return.
-    fn pairs_among_marked(&mut self, voxels: &[(u32, u16, u32)], now: u32) -> Vec<(u32, u32)> {
-        const MARK: u32 = 1 << 31;
+    /// The 26-neighbour pairs (i < j) among `voxels` (block, voxel, _), the elements of
+    /// segment `id`: found through the block windows, by marking them in their blocks'
+    /// segment arrays for the while (they hold `id` again on return).
+    fn pairs_within(&mut self, voxels: &[(u32, u16, u32)], id: u32) -> Vec<(u32, u32)> {
+        const MARK: u32 = NEW_VOXEL;
         for (k, &(b, l, _)) in voxels.iter().enumerate() {
-            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], now);
+            debug_assert_eq!(self.blocks[b as usize].segment[l as usize], id);
             self.blocks[b as usize].segment[l as usize] = MARK | k as u32;
         }
         let mut pairs = Vec::with_capacity(voxels.len() * 8);
@@ -660,7 +741,7 @@ impl IncrementalQpos {
             }
         }
         for &(b, l, _) in voxels {
-            self.blocks[b as usize].segment[l as usize] = now;
+            self.blocks[b as usize].segment[l as usize] = id;
         }
         pairs
     }
@@ -678,7 +759,7 @@ impl IncrementalQpos {
                 units.push(unit_normal(&e.normal()));
             }
         }
-        let pairs = self.pairs_among_marked(&own, id);
+        let pairs = self.pairs_within(&own, id);
         let edges = sort_edges(pairs.into_iter().map(|(i, j)| {
             let (i_, j_) = (i as usize, j as usize);
             (i, j, edge_weight(&centers[i_], &units[i_], &centers[j_], &units[j_]))
@@ -916,12 +997,18 @@ impl IncrementalQpos {
         let fresh: Vec<(u32, u16, u32)> = in_voxel_order(&voxels).into_iter().map(|k| fresh[k]).collect();
 
         // 2. New voxels join a bordering segment when cheap enough. Cost models are kept
-        //    until their segment grows.
+        //    until their segment grows. What lies around each new voxel is read for all
+        //    of them first, on the pool's threads; a new voxel that joins a segment is
+        //    then around the later ones as an element of it.
+        let around = self.neighbourhoods(&fresh);
+        let mut joined = vec![NONE; fresh.len()];
+        // The new voxels left, and the position among them of each new voxel (NONE: joined).
         let mut rest: Vec<(u32, u16, u32)> = Vec::new();
+        let mut rest_at = vec![NONE; fresh.len()];
         let mut candidates = Vec::new();
         let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
-        for (b, local, i) in fresh {
-            self.neighbour_segments(b, local, NONE, &mut candidates);
+        for (k, &(b, local, i)) in fresh.iter().enumerate() {
+            around.segments(k, |j| joined[j as usize], &mut candidates);
             let (c, n) = (wide(&centers[i as usize]), wide(&normals[i as usize]));
             let mut best: Option<(f64, u32)> = None;
             for &id in &candidates {
@@ -939,9 +1026,13 @@ impl IncrementalQpos {
                 Some((_, id)) => {
                     touch(&mut before, &self.segments, id);
                     models[id as usize] = None;
+                    joined[k] = id;
                     self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
-                None => rest.push((b, local, i)),
+                None => {
+                    rest_at[k] = rest.len() as u32;
+                    rest.push((b, local, i));
+                }
             }
         }
 
@@ -950,25 +1041,39 @@ impl IncrementalQpos {
         let mut created = Vec::new();
         let min_size = self.cfg.min_size.unwrap_or((self.cfg.expected_size / 2.0).floor() as u32);
         if !rest.is_empty() {
-            // The graph of batch QPOS among them, its edges weighed as they are listed.
+            // The graph of batch QPOS among them: the 26-neighbour pairs (i < j).
+            let mut pairs = Vec::with_capacity(rest.len() * 8);
+            for (k, &r) in rest_at.iter().enumerate().filter(|(_, &r)| r != NONE) {
+                let later = around.new_voxels(k).filter(|&j| j as usize > k).map(|j| rest_at[j as usize]);
+                pairs.extend(later.filter(|&q| q != NONE).map(|q| (r, q)));
+            }
             let units: Vec<[f64; 3]> = rest.iter().map(|r| unit_normal(&wide(&normals[r.2 as usize]))).collect();
             let pos = |k: u32| wide(&centers[rest[k as usize].2 as usize]);
-            let edges = sort_edges(
-                self.pairs_among(&rest)
-                    .into_iter()
-                    .map(|(i, j)| (i, j, edge_weight(&pos(i), &units[i as usize], &pos(j), &units[j as usize]))),
-            );
+            let edges = sort_pairs_by_weight(&pairs, |i, j| {
+                edge_weight(&pos(i), &units[i as usize], &pos(j), &units[j as usize])
+            });
             let groups = merge_by_size(rest.len(), &edges, &self.cfg);
+            // The members of each group, ascending: group g is `member[first[g]..first[g + 1]]`.
             let count = groups.iter().max().map_or(0, |&m| m as usize + 1);
-            let mut members: Vec<Vec<usize>> = vec![Vec::new(); count];
-            for (k, &g) in groups.iter().enumerate() {
-                members[g as usize].push(k);
+            let mut first = vec![0usize; count + 1];
+            for &g in &groups {
+                first[g as usize + 1] += 1;
             }
-            for group in members {
+            for g in 0..count {
+                first[g + 1] += first[g];
+            }
+            let mut next = first.clone();
+            let mut member = vec![0usize; groups.len()];
+            for (k, &g) in groups.iter().enumerate() {
+                member[next[g as usize]] = k;
+                next[g as usize] += 1;
+            }
+            for g in 0..count {
+                let group = &member[first[g]..first[g + 1]];
                 let mut target = None;
                 if group.len() < min_size as usize {
                     let mut best: Option<(f64, u32)> = None;
-                    for &k in &group {
+                    for &k in group {
                         let (b, local, i) = rest[k];
                         self.neighbour_segments(b, local, NONE, &mut candidates);
                         for &id in &candidates {
@@ -998,7 +1103,7 @@ impl IncrementalQpos {
                         id
                     }
                 };
-                for &k in &group {
+                for &k in group {
                     let (b, local, i) = rest[k];
                     self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
@@ -1500,18 +1605,20 @@ mod storage_tests {
     }
 
     #[test]
-    fn pairs_among_new_voxels_equal_the_graph_of_them() {
+    fn neighbourhoods_of_new_voxels_are_the_segments_and_new_voxels_around_them() {
         // Elements in some blocks, and new voxels among and around them (across block
-        // borders, negative coordinates too): the pairs found through the block windows
-        // are the 26-neighbour edges of the graph of the new voxels alone.
+        // borders, negative coordinates too): read through the block windows, the new
+        // voxels around each are its 26-neighbour edges in the graph of the new voxels
+        // alone, and the segments around it those of the elements among its neighbours.
         let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
-        let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
+        let mut q = IncrementalQpos::new(QposConfig { expected_size: 8.0, ..Default::default() }, 9.0).unwrap();
         let mut taken: BTreeSet<Voxel> = BTreeSet::new();
         let old: Vec<Voxel> = (0..400).map(|_| [0, 1, 2].map(|_| rng.random_range(-10..10i64))).collect();
         let old: Vec<Voxel> = old.into_iter().filter(|v| taken.insert(*v)).collect();
         let blocks: Vec<BlockKey> = old.iter().map(|v| split(v).0).collect::<BTreeSet<_>>().into_iter().collect();
         let c: Vec<[f32; 3]> = old.iter().map(|v| v.map(|x| x as f32 * 0.02)).collect();
         q.update(&blocks, &old, &c, &vec![[0.0, 0.0, 1.0]; old.len()]).unwrap();
+        assert!(q.segment_count() > 10, "{} segments", q.segment_count());
         let new: Vec<Voxel> = (0..600).map(|_| [0, 1, 2].map(|_| rng.random_range(-12..12i64))).collect();
         let new: Vec<Voxel> = new.into_iter().filter(|v| taken.insert(*v)).collect();
         let slots: Vec<(u32, u16, u32)> = new
@@ -1521,7 +1628,10 @@ mod storage_tests {
                 (q.block_slot(key), local, 0)
             })
             .collect();
-        let mut pairs = q.pairs_among(&slots);
+        let around = q.neighbourhoods(&slots);
+        let mut pairs: Vec<(u32, u32)> = (0..new.len())
+            .flat_map(|k| around.new_voxels(k).filter(move |&j| j as usize > k).map(move |j| (k as u32, j)))
+            .collect();
         pairs.sort_unstable();
         let c: Vec<[f64; 3]> = new.iter().map(|v| v.map(|x| x as f64 * 0.02)).collect();
         let graph = crate::segment::Graph::from_voxels(&new, &c, &vec![[0.0, 0.0, 1.0]; new.len()], 26).unwrap();
@@ -1529,6 +1639,29 @@ mod storage_tests {
         want.sort_unstable();
         assert!(want.len() > 100, "{} pairs", want.len());
         assert_eq!(pairs, want);
+        // The segments around each: of the old voxels among its 26 neighbours; and a new
+        // voxel given a segment counts as one of it.
+        let mut segments = Vec::new();
+        let mut bordering = 0;
+        for (k, v) in new.iter().enumerate() {
+            let mut want: Vec<u32> = (0..27)
+                .filter(|&n| n != 13)
+                .filter_map(|n| q.segment_of(&[v[0] + n % 3 - 1, v[1] + (n / 3) % 3 - 1, v[2] + n / 9 - 1]))
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            around.segments(k, |_| NONE, &mut segments);
+            assert_eq!(segments, want, "around {v:?}");
+            bordering += usize::from(want.len() > 1);
+            if let Some(j) = around.new_voxels(k).next() {
+                around.segments(k, |i| if i == j { 7 } else { NONE }, &mut segments);
+                want.push(7);
+                want.sort_unstable();
+                want.dedup();
+                assert_eq!(segments, want, "around {v:?}, with new voxel {j} in segment 7");
+            }
+        }
+        assert!(bordering > 20, "{bordering} new voxels between segments");
         // The marks are gone: the blocks hold exactly the old elements.
         assert_eq!(q.element_count(), old.len());
         assert!(q.blocks.iter().all(|b| b.segment.iter().all(|&id| id == NONE || (id as usize) < q.segments.len())));
