@@ -151,26 +151,31 @@ impl BlockElements {
 
     /// Brings the block's elements in `region` up to `list`, all of its surface voxels
     /// there now, in voxel order: elements there not listed left the surface, those whose
-    /// normal turned take the new one (and a new centre, if it moved). Returns what that
-    /// does to the sums of each segment involved, and the listed voxels that are not
-    /// elements yet.
-    fn apply_surface(&mut self, list: &[SurfacePoint], region: &VoxelMask) -> (Vec<SegmentDelta>, Vec<SurfacePoint>) {
+    /// normal turned take the new one (and a new centre, if it moved). Appends what that
+    /// does to the sums of each segment involved to `deltas` (one entry per segment), and
+    /// the listed voxels that are not elements yet to `new`.
+    fn apply_surface(
+        &mut self,
+        list: &[SurfacePoint],
+        region: &VoxelMask,
+        deltas: &mut Vec<SegmentDelta>,
+        new: &mut Vec<SurfacePoint>,
+    ) {
         // The reads below, in voxel order, are scattered over the block's elements (kept
         // in insertion order): all of them are requested first.
         prefetch_lines(&self.slot);
         prefetch_lines(&self.items);
-        let mut deltas: Vec<SegmentDelta> = Vec::new();
-        fn delta(deltas: &mut Vec<SegmentDelta>, segment: u32) -> &mut SegmentDelta {
-            match deltas.iter().position(|d| d.segment == segment) {
-                Some(k) => &mut deltas[k],
+        let first = deltas.len();
+        let delta = |deltas: &mut Vec<SegmentDelta>, segment: u32| -> usize {
+            match deltas[first..].iter().position(|d| d.segment == segment) {
+                Some(k) => first + k,
                 None => {
                     deltas.push(SegmentDelta { segment, ..Default::default() });
-                    deltas.last_mut().expect("just pushed")
+                    deltas.len() - 1
                 }
             }
-        }
+        };
         let mut listed = [0u64; BLOCK_VOXELS / 64];
-        let mut new = Vec::new();
         for point in list {
             let local = point.index;
             listed[local as usize / 64] |= 1 << (local % 64);
@@ -186,7 +191,8 @@ impl BlockElements {
             if *c == e.pos && cos >= NORMAL_TOLERANCE_COS {
                 continue;
             }
-            let d = delta(&mut deltas, e.segment);
+            let k = delta(deltas, e.segment);
+            let d = &mut deltas[k];
             if *c == e.pos {
                 for ((acc, to), from) in d.turned.iter_mut().zip(wn).zip(en) {
                     *acc += to - from;
@@ -203,13 +209,13 @@ impl BlockElements {
             let e = self.items[k];
             let (word, bit) = (e.local as usize / 64, 1 << (e.local % 64));
             if listed[word] & bit == 0 && region[word] & bit != 0 {
-                delta(&mut deltas, e.segment).removed.add(&e.pos(), &e.normal());
+                let d = delta(deltas, e.segment);
+                deltas[d].removed.add(&e.pos(), &e.normal());
                 self.remove(e.local); // the last element takes its place
             } else {
                 k += 1;
             }
         }
-        (deltas, new)
     }
 }
 
@@ -960,33 +966,48 @@ impl IncrementalQpos {
             .map(|(b, (blk, p))| (b as u32, p, blk))
             .collect();
         work.sort_unstable_by_key(|w| w.1);
-        let results: Vec<(u32, Vec<SegmentDelta>, Vec<SurfacePoint>)> = work
+        // Each task appends the results of a run of blocks to its own lists (a list per
+        // block was an allocation per block), in block order.
+        #[derive(Default)]
+        struct Applied {
+            /// (block, how many deltas, how many new voxels).
+            blocks: Vec<(u32, usize, usize)>,
+            deltas: Vec<SegmentDelta>,
+            new: Vec<SurfacePoint>,
+        }
+        let parts: Vec<Applied> = work
             .into_par_iter()
-            .map(|(b, p, blk)| {
-                let (deltas, new) = blk.apply_surface(&incoming[p].1, &regions[p]);
-                (b, deltas, new)
+            .with_min_len(16)
+            .fold(Applied::default, |mut out, (b, p, blk)| {
+                let (d, n) = (out.deltas.len(), out.new.len());
+                blk.apply_surface(&incoming[p].1, &regions[p], &mut out.deltas, &mut out.new);
+                out.blocks.push((b, out.deltas.len() - d, out.new.len() - n));
+                out
             })
             .collect();
         // The new voxels: (block, voxel in it, row of `centers` and `normals`).
         let mut fresh: Vec<(u32, u16, u32)> = Vec::new();
         let (mut centers, mut normals) = (Vec::new(), Vec::new());
-        for (b, deltas, new) in results {
-            for d in deltas {
-                touch(&mut before, &self.segments, d.segment);
-                let seg = &mut self.segments[d.segment as usize];
-                seg.stats.subtract(&d.removed);
-                seg.stats.merge(&d.added);
-                seg.stats.shift_normal_sum(&d.turned);
-                let net = d.added.count as i32 - d.removed.count as i32;
-                if net != 0 {
-                    seg.count_in(b, net);
-                    self.elements = (self.elements as i64 + net as i64) as usize;
+        for part in parts {
+            let (mut deltas, mut new) = (part.deltas.iter(), part.new.iter());
+            for (b, nd, nn) in part.blocks {
+                for d in deltas.by_ref().take(nd) {
+                    touch(&mut before, &self.segments, d.segment);
+                    let seg = &mut self.segments[d.segment as usize];
+                    seg.stats.subtract(&d.removed);
+                    seg.stats.merge(&d.added);
+                    seg.stats.shift_normal_sum(&d.turned);
+                    let net = d.added.count as i32 - d.removed.count as i32;
+                    if net != 0 {
+                        seg.count_in(b, net);
+                        self.elements = (self.elements as i64 + net as i64) as usize;
+                    }
                 }
-            }
-            for point in new {
-                fresh.push((b, point.index, centers.len() as u32));
-                centers.push(point.center);
-                normals.push(point.normal);
+                for point in new.by_ref().take(nn) {
+                    fresh.push((b, point.index, centers.len() as u32));
+                    centers.push(point.center);
+                    normals.push(point.normal);
+                }
             }
         }
 
