@@ -27,7 +27,7 @@ pub use fusion::{FuseUpdate, Fusion, ProbabilityImage};
 pub use integrate::Update;
 pub(crate) use mesh::argmax;
 pub use scores::{class_planes_to_pixels, upsampled_labels, Scores};
-pub use surface::{BlockSurface, Surface, SurfacePoint};
+pub use surface::{BlockSurface, BlockSurfaces, Surface, SurfacePoint};
 
 pub use transfer::Transfer;
 

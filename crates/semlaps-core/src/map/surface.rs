@@ -41,6 +41,64 @@ pub struct SurfacePoint {
 /// The surface voxels of one block, in voxel index order.
 pub type BlockSurface = (super::BlockKey, Vec<SurfacePoint>);
 
+/// The surface voxels of a list of blocks in one list, block after block (a list per
+/// block cost an allocation per block on every key-frame): block k is `keys[k]`, and its
+/// voxels, in voxel index order, are `points(k)`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BlockSurfaces {
+    keys: Vec<super::BlockKey>,
+    /// Where each block's voxels end in `points`.
+    ends: Vec<usize>,
+    points: Vec<SurfacePoint>,
+}
+
+impl BlockSurfaces {
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    pub fn key(&self, k: usize) -> super::BlockKey {
+        self.keys[k]
+    }
+
+    pub fn points(&self, k: usize) -> &[SurfacePoint] {
+        let start = if k == 0 { 0 } else { self.ends[k - 1] };
+        &self.points[start..self.ends[k]]
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = (super::BlockKey, &[SurfacePoint])> + '_ {
+        (0..self.len()).map(|k| (self.keys[k], self.points(k)))
+    }
+
+    /// Ends block `key`, whose voxels are those pushed onto `points` since the last block.
+    fn end_block(&mut self, key: super::BlockKey) {
+        self.keys.push(key);
+        self.ends.push(self.points.len());
+    }
+
+    fn append(&mut self, other: BlockSurfaces) {
+        let offset = self.points.len();
+        self.keys.extend(other.keys);
+        self.ends.extend(other.ends.into_iter().map(|e| e + offset));
+        self.points.extend(other.points);
+    }
+}
+
+impl FromIterator<BlockSurface> for BlockSurfaces {
+    fn from_iter<I: IntoIterator<Item = BlockSurface>>(blocks: I) -> Self {
+        let mut all = BlockSurfaces::default();
+        for (key, points) in blocks {
+            all.points.extend(points);
+            all.end_block(key);
+        }
+        all
+    }
+}
+
 impl VoxelMap {
     /// Surface voxels with at least `min_weight`, in blocks changed after revision `since`
     /// (0 = all). Ordered by block key, then voxel index: deterministic.
@@ -69,40 +127,32 @@ impl VoxelMap {
     /// flattened and sorted back into blocks.
     pub fn block_surfaces_in(&self, min_weight: f32, blocks: &[super::BlockKey]) -> Vec<BlockSurface> {
         let order = self.allocated_in_key_order(blocks);
-        self.block_surfaces_of(min_weight, order.iter().map(|&bi| (bi, &ALL_VOXELS)).collect())
+        let blocks: Vec<_> = order.iter().map(|&bi| (bi, &ALL_VOXELS)).collect();
+        self.block_surfaces_of(min_weight, &blocks).iter().map(|(k, p)| (k, p.to_vec())).collect()
     }
 
     /// `block_surfaces_in` over a region, e.g. `changed_region`: the surface voxels among
     /// the voxels each block's mask selects (blocks in key order, each once; keys the map
     /// does not hold are skipped).
-    pub fn block_surfaces_in_region(
-        &self,
-        min_weight: f32,
-        region: &[(super::BlockKey, VoxelMask)],
-    ) -> Vec<BlockSurface> {
-        let blocks = region.iter().filter_map(|(k, m)| self.index.get(k).map(|&i| (i as usize, m))).collect();
-        self.block_surfaces_of(min_weight, blocks)
+    pub fn block_surfaces_in_region(&self, min_weight: f32, region: &[(super::BlockKey, VoxelMask)]) -> BlockSurfaces {
+        let blocks: Vec<_> = region.iter().filter_map(|(k, m)| self.index.get(k).map(|&i| (i as usize, m))).collect();
+        self.block_surfaces_of(min_weight, &blocks)
     }
 
     /// `block_surfaces_in_region` over a region by block slot (`changed_region_slots`).
-    pub(crate) fn block_surfaces_in_slots(&self, min_weight: f32, region: &[(u32, VoxelMask)]) -> Vec<BlockSurface> {
-        self.block_surfaces_of(min_weight, region.iter().map(|(i, m)| (*i as usize, m)).collect())
+    pub(crate) fn block_surfaces_in_slots(&self, min_weight: f32, region: &[(u32, VoxelMask)]) -> BlockSurfaces {
+        let blocks: Vec<_> = region.iter().map(|(i, m)| (*i as usize, m)).collect();
+        self.block_surfaces_of(min_weight, &blocks)
     }
 
-    fn block_surfaces_of(&self, min_weight: f32, blocks: Vec<(usize, &VoxelMask)>) -> Vec<BlockSurface> {
-        blocks
-            .into_par_iter()
-            .map(|(bi, mask)| {
-                // The candidates bound the count: one allocation per block.
-                let near = &self.blocks[bi].near_surface;
-                let bound = near.iter().zip(mask).map(|(w, m)| (w & m).count_ones() as usize).sum();
-                let mut points = Vec::with_capacity(bound);
-                self.scan_block(bi, min_weight, mask, |i, v, n| {
-                    points.push(SurfacePoint { index: i as u16, center: self.voxel_center(v), normal: n })
-                });
-                (self.keys[bi], points)
-            })
-            .collect()
+    fn block_surfaces_of(&self, min_weight: f32, blocks: &[(usize, &VoxelMask)]) -> BlockSurfaces {
+        let scan = |&(bi, mask): &(usize, &VoxelMask), out: &mut BlockSurfaces| {
+            self.scan_block(bi, min_weight, mask, |i, v, n| {
+                out.points.push(SurfacePoint { index: i as u16, center: self.voxel_center(v), normal: n })
+            });
+            out.end_block(self.keys[bi]);
+        };
+        gather(blocks, scan, BlockSurfaces::append)
     }
 
     /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi` among
@@ -140,7 +190,7 @@ impl VoxelMap {
     fn surface_of(&self, min_weight: f32, order: &[usize]) -> Surface {
         let trunc = self.config.truncation();
         let classes = self.config.num_classes;
-        let scan = |bi: usize, out: &mut Surface| {
+        let scan = |&bi: &usize, out: &mut Surface| {
             let block = &self.blocks[bi];
             self.scan_block(bi, min_weight, &ALL_VOXELS, |i, v, n| {
                 let t = block.tsdf[i];
@@ -238,12 +288,12 @@ impl Neighbours {
 /// Runs `scan` on the blocks `order` in parallel, appending in that order: each task
 /// fills one part over a run of blocks (not one per block, which cost an allocation
 /// for every block), then the parts are joined.
-fn gather<T: Default + Send>(order: &[usize], scan: impl Fn(usize, &mut T) + Sync, append: impl Fn(&mut T, T)) -> T {
+fn gather<B: Sync, T: Default + Send>(order: &[B], scan: impl Fn(&B, &mut T) + Sync, append: impl Fn(&mut T, T)) -> T {
     let parts: Vec<T> = order
         .par_iter()
         .with_min_len(64)
-        .fold(T::default, |mut out, &bi| {
-            scan(bi, &mut out);
+        .fold(T::default, |mut out, block| {
+            scan(block, &mut out);
             out
         })
         .collect();
@@ -345,7 +395,9 @@ mod tests {
                 let unselected = |ps: &[SurfacePoint]| ps.iter().filter(|p| !selected(p)).copied().collect::<Vec<_>>();
                 assert_eq!(unselected(&now), unselected(&old), "block {key:?}");
                 outside += unselected(&now).len();
-                let read = map.block_surfaces_in_region(0.0, &[(key, *mask)]).pop().unwrap().1;
+                let region = map.block_surfaces_in_region(0.0, &[(key, *mask)]);
+                assert_eq!((region.len(), region.key(0)), (1, key));
+                let read = region.points(0);
                 assert_eq!(read, now.iter().filter(|p| selected(p)).copied().collect::<Vec<_>>());
                 inside += read.len();
             }
@@ -422,6 +474,8 @@ mod tests {
         let blocks = map.changed_blocks_and_neighbours(before);
         let flat = map.surface_in(1.0, &blocks);
         let per_block = map.block_surfaces_in(1.0, &blocks);
+        // Enough blocks for the parallel scan to read them in several parts, joined after.
+        assert!(blocks.len() > 2 * 64, "{} blocks", blocks.len());
         assert_eq!(per_block.iter().map(|b| b.0).collect::<Vec<_>>(), blocks);
         let mut row = 0;
         for (key, points) in &per_block {

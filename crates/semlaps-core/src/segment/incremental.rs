@@ -30,8 +30,8 @@ use super::graph::{edge_weight, sort_edges, sort_pairs_by_weight, unit_normal};
 use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
-    prefetch_lines, BlockSurface, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE,
-    BLOCK_VOXELS,
+    prefetch_lines, BlockSurface, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS,
+    BLOCK_SIDE, BLOCK_VOXELS,
 };
 use crate::{Error, Result};
 
@@ -308,7 +308,7 @@ impl Touched {
 /// and normals) of the blocks changed after a revision, and of the voxels across their
 /// faces, whose normals and crossings a change reaches (`VoxelMap::changed_region`).
 pub struct MapSurface {
-    blocks: Vec<BlockSurface>,
+    blocks: BlockSurfaces,
     /// Per block, the voxels read: elements outside it stay as they are.
     regions: Vec<VoxelMask>,
 }
@@ -931,13 +931,13 @@ impl IncrementalQpos {
                 )));
             }
         }
-        self.apply(&incoming, &vec![ALL_VOXELS; incoming.len()])
+        self.apply(&incoming.into_iter().collect(), &vec![ALL_VOXELS; sorted_blocks.len()])
     }
 
     /// `update` with its input checked and by block: every changed block (ascending keys,
     /// each once) with all of its surface voxels now among those its `regions` mask
     /// selects, in voxel order.
-    fn apply(&mut self, incoming: &[BlockSurface], regions: &[VoxelMask]) -> Result<SegmentChanges> {
+    fn apply(&mut self, incoming: &BlockSurfaces, regions: &[VoxelMask]) -> Result<SegmentChanges> {
         // Statistics of every segment as it was before this update first touched it.
         let mut before = Touched::default();
         let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
@@ -950,7 +950,7 @@ impl IncrementalQpos {
         // with its first elements gets a slot.
         let mut found: Vec<(u32, usize)> = Vec::with_capacity(incoming.len());
         for (p, (key, list)) in incoming.iter().enumerate() {
-            let b = if list.is_empty() { self.block_index.get(key).copied() } else { Some(self.block_slot(*key)) };
+            let b = if list.is_empty() { self.block_index.get(&key).copied() } else { Some(self.block_slot(key)) };
             found.extend(b.map(|b| (b, p)));
         }
         let mut at = vec![usize::MAX; self.blocks.len()];
@@ -980,7 +980,7 @@ impl IncrementalQpos {
             .with_min_len(16)
             .fold(Applied::default, |mut out, (b, p, blk)| {
                 let (d, n) = (out.deltas.len(), out.new.len());
-                blk.apply_surface(&incoming[p].1, &regions[p], &mut out.deltas, &mut out.new);
+                blk.apply_surface(incoming.points(p), &regions[p], &mut out.deltas, &mut out.new);
                 out.blocks.push((b, out.deltas.len() - d, out.new.len() - n));
                 out
             })
