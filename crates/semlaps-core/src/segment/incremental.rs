@@ -1022,14 +1022,17 @@ impl IncrementalQpos {
         //    of them first, on the pool's threads; a new voxel that joins a segment is
         //    then around the later ones as an element of it.
         let around = self.neighbourhoods(&fresh);
-        let mut joined = vec![NONE; fresh.len()];
-        // The new voxels left, and the position among them of each new voxel (NONE: joined).
+        // The segment each new voxel is in so far (NONE: none yet).
+        let mut placed = vec![NONE; fresh.len()];
+        // The new voxels left (with their positions among the new voxels), and the
+        // position among them of each new voxel (NONE: joined).
         let mut rest: Vec<(u32, u16, u32)> = Vec::new();
+        let mut rest_new: Vec<usize> = Vec::new();
         let mut rest_at = vec![NONE; fresh.len()];
         let mut candidates = Vec::new();
         let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
         for (k, &(b, local, i)) in fresh.iter().enumerate() {
-            around.segments(k, |j| joined[j as usize], &mut candidates);
+            around.segments(k, |j| placed[j as usize], &mut candidates);
             let (c, n) = (wide(&centers[i as usize]), wide(&normals[i as usize]));
             let mut best: Option<(f64, u32)> = None;
             for &id in &candidates {
@@ -1047,12 +1050,13 @@ impl IncrementalQpos {
                 Some((_, id)) => {
                     touch(&mut before, &self.segments, id);
                     models[id as usize] = None;
-                    joined[k] = id;
+                    placed[k] = id;
                     self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
                 None => {
                     rest_at[k] = rest.len() as u32;
                     rest.push((b, local, i));
+                    rest_new.push(k);
                 }
             }
         }
@@ -1095,8 +1099,9 @@ impl IncrementalQpos {
                 if group.len() < min_size as usize {
                     let mut best: Option<(f64, u32)> = None;
                     for &k in group {
-                        let (b, local, i) = rest[k];
-                        self.neighbour_segments(b, local, NONE, &mut candidates);
+                        let i = rest[k].2;
+                        // Around it: the elements, and the new voxels placed so far.
+                        around.segments(rest_new[k], |j| placed[j as usize], &mut candidates);
                         for &id in &candidates {
                             if models.len() <= id as usize {
                                 models.resize(self.segments.len(), None);
@@ -1126,6 +1131,7 @@ impl IncrementalQpos {
                 };
                 for &k in group {
                     let (b, local, i) = rest[k];
+                    placed[rest_new[k]] = id;
                     self.add_element(b, local, centers[i as usize], normals[i as usize], id);
                 }
             }
