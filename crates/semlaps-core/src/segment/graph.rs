@@ -44,7 +44,10 @@ fn sort_by_buckets(items: &mut Vec<(u64, u64)>) {
         out[next[b] as usize] = *e;
         next[b] += 1;
     }
-    // The buckets, sorted on the pool's threads (there are thousands, most tiny).
+    // The buckets, sorted on the pool's threads. Where some weight is zero, the span
+    // covers every binary order of magnitude, and most edges fall into a few dozen
+    // buckets: those are split between the threads too. (Keeping the tiny weights out
+    // of the span made batch QPOS on a mesh with many zero weights slower.)
     let mut buckets: Vec<&mut [(u64, u64)]> = Vec::with_capacity(1 << BITS);
     let mut tail = out.as_mut_slice();
     for w in start.windows(2) {
@@ -54,7 +57,7 @@ fn sort_by_buckets(items: &mut Vec<(u64, u64)>) {
         }
         tail = after;
     }
-    buckets.par_iter_mut().with_min_len(64).for_each(|b| b.sort_unstable());
+    buckets.par_iter_mut().for_each(|b| b.sort_unstable());
     *items = out;
 }
 
