@@ -74,6 +74,13 @@ impl BlockSurfaces {
         (0..self.len()).map(|k| (self.keys[k], self.points(k)))
     }
 
+    /// Blocks `keys`, block k's voxels ending at `ends[k]` in `points`.
+    pub(crate) fn from_parts(keys: Vec<super::BlockKey>, ends: Vec<usize>, points: Vec<SurfacePoint>) -> Self {
+        debug_assert!(keys.len() == ends.len() && ends.windows(2).all(|w| w[0] <= w[1]));
+        debug_assert_eq!(ends.last().copied().unwrap_or(0), points.len());
+        BlockSurfaces { keys, ends, points }
+    }
+
     /// Ends block `key`, whose voxels are those pushed onto `points` since the last block.
     fn end_block(&mut self, key: super::BlockKey) {
         self.keys.push(key);
@@ -85,17 +92,6 @@ impl BlockSurfaces {
         self.keys.extend(other.keys);
         self.ends.extend(other.ends.into_iter().map(|e| e + offset));
         self.points.extend(other.points);
-    }
-}
-
-impl FromIterator<BlockSurface> for BlockSurfaces {
-    fn from_iter<I: IntoIterator<Item = BlockSurface>>(blocks: I) -> Self {
-        let mut all = BlockSurfaces::default();
-        for (key, points) in blocks {
-            all.points.extend(points);
-            all.end_block(key);
-        }
-        all
     }
 }
 

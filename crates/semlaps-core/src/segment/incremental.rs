@@ -30,8 +30,8 @@ use super::graph::{edge_weight, sort_edges, sort_pairs_by_weight, unit_normal};
 use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
-    prefetch_lines, BlockSurface, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS,
-    BLOCK_SIDE, BLOCK_VOXELS,
+    prefetch_lines, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE,
+    BLOCK_VOXELS,
 };
 use crate::{Error, Result};
 
@@ -903,10 +903,12 @@ impl IncrementalQpos {
         sorted_blocks.sort_unstable();
         sorted_blocks.dedup();
         let position: FxHashMap<BlockKey, usize> = sorted_blocks.iter().enumerate().map(|(i, b)| (*b, i)).collect();
-        let mut incoming: Vec<BlockSurface> = sorted_blocks.iter().map(|&key| (key, Vec::new())).collect();
+        // Each voxel's block (by position), then the voxels in one list, block after block.
+        let mut block_of: Vec<usize> = Vec::with_capacity(voxels.len());
+        let mut counts = vec![0usize; sorted_blocks.len()];
         let mut last: Option<(BlockKey, usize)> = None; // surfaces come block by block
         for (i, v) in voxels.iter().enumerate() {
-            let (key, local) = split(v);
+            let key = split(v).0;
             let p = match last {
                 Some((k, p)) if k == key => p,
                 _ => {
@@ -920,18 +922,36 @@ impl IncrementalQpos {
             if centers[i].iter().chain(&normals[i]).any(|x| !x.is_finite()) {
                 return Err(Error::invalid(format!("voxel {v:?} has a non-finite centre or normal")));
             }
-            incoming[p].1.push(SurfacePoint { index: local, center: centers[i], normal: normals[i] });
+            block_of.push(p);
+            counts[p] += 1;
         }
-        for (key, list) in &mut incoming {
+        let mut ends = Vec::with_capacity(counts.len());
+        let mut end = 0;
+        for &n in &counts {
+            end += n;
+            ends.push(end);
+        }
+        let mut next: Vec<usize> = ends.iter().zip(&counts).map(|(e, n)| e - n).collect();
+        let blank = SurfacePoint { index: 0, center: [0.0; 3], normal: [0.0; 3] };
+        let mut points = vec![blank; voxels.len()]; // every slot is written below
+        for (i, (v, &p)) in voxels.iter().zip(&block_of).enumerate() {
+            points[next[p]] = SurfacePoint { index: split(v).1, center: centers[i], normal: normals[i] };
+            next[p] += 1;
+        }
+        let mut start = 0;
+        for (&key, &end) in sorted_blocks.iter().zip(&ends) {
+            let list = &mut points[start..end];
             list.sort_by_key(|point| point.index);
             if let Some(w) = list.windows(2).find(|w| w[0].index == w[1].index) {
                 return Err(Error::invalid(format!(
                     "voxel {:?} is listed twice",
-                    VoxelMap::voxel_at(*key, w[0].index as usize)
+                    VoxelMap::voxel_at(key, w[0].index as usize)
                 )));
             }
+            start = end;
         }
-        self.apply(&incoming.into_iter().collect(), &vec![ALL_VOXELS; sorted_blocks.len()])
+        let incoming = BlockSurfaces::from_parts(sorted_blocks, ends, points);
+        self.apply(&incoming, &vec![ALL_VOXELS; incoming.len()])
     }
 
     /// `update` with its input checked and by block: every changed block (ascending keys,
