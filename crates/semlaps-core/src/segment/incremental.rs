@@ -1406,6 +1406,35 @@ mod tests {
     }
 
     #[test]
+    fn bad_updates_are_refused_with_one_message_and_change_nothing() {
+        let (vox, c, n) = plane(0..12);
+        let mut q = IncrementalQpos::new(QposConfig::default(), 9.0).unwrap();
+        q.update(&blocks_of(&vox), &vox, &c, &n).unwrap();
+        let state = (q.assignments(true), q.segment_count(), q.updates());
+        // A second strip in the next blocks, spoilt in one way at a time.
+        let (v2, c2, n2) = plane(16..24);
+        let b2 = blocks_of(&v2);
+        let twice: Vec<Voxel> = [v2.clone(), vec![v2[3]]].concat();
+        let (c_twice, n_twice) = ([c2.clone(), vec![c2[3]]].concat(), [n2.clone(), vec![n2[3]]].concat());
+        let mut nan = c2.clone();
+        nan[5][1] = f32::NAN;
+        type Case<'a> = (&'a [BlockKey], &'a [Voxel], &'a [[f32; 3]], &'a [[f32; 3]], &'a str);
+        let cases: [Case; 4] = [
+            (&b2[1..], &v2, &c2, &n2, "lies outside the changed blocks"),
+            (&b2, &twice, &c_twice, &n_twice, "is listed twice"),
+            (&b2, &v2, &nan, &n2, "non-finite centre or normal"),
+            (&b2, &v2, &c2[1..], &n2, "one row per voxel"),
+        ];
+        for (blocks, voxels, centers, normals, message) in cases {
+            let err = q.update(blocks, voxels, centers, normals).unwrap_err().to_string();
+            assert!(err.contains(message), "{err:?} should say {message:?}");
+            assert_eq!((q.assignments(true), q.segment_count(), q.updates()), state, "after {message:?}");
+        }
+        q.update(&b2, &v2, &c2, &n2).unwrap();
+        assert_eq!(q.element_count(), vox.len() + v2.len());
+    }
+
+    #[test]
     fn segments_fed_a_strip_at_a_time_are_split_near_the_expected_size() {
         // A 16-voxel-wide floor revealed one column per update: each column is too small
         // to be a segment of its own and joins one beside it, which would grow without
