@@ -311,6 +311,9 @@ pub struct MapSurface {
     blocks: BlockSurfaces,
     /// Per block, the voxels read: elements outside it stay as they are.
     regions: Vec<VoxelMask>,
+    /// The map read (`VoxelMap::id`), and each block's slot in it.
+    map: u64,
+    map_slots: Vec<u32>,
 }
 
 impl MapSurface {
@@ -324,9 +327,28 @@ impl MapSurface {
         // Every block listed is allocated in the map, so each comes back, and the map's
         // surface is valid input (finite, in voxel order, each voxel once).
         let blocks = map.block_surfaces_in_slots(min_weight, &region);
-        Ok(MapSurface { blocks, regions: region.into_iter().map(|r| r.1).collect() })
+        let (map_slots, regions) = region.into_iter().unzip();
+        Ok(MapSurface { blocks, regions, map: map.id(), map_slots })
     }
 }
+
+/// Which block of an `IncrementalQpos` each block of one map is, by the map's block slot
+/// (a map never moves or drops a block, and another map has another `id`). The changed
+/// region of a key-frame names its blocks by slot, and finding them by key in the hash
+/// table, out of the caches after the frames in between, was a twentieth of an update.
+#[derive(Clone, Default)]
+struct MapSlots {
+    /// The map's `id` (0, which no map has: none yet).
+    map: u64,
+    /// Per map slot: the block's slot, NOT_HELD (it holds no elements), or NOT_SEEN.
+    slot: Vec<u32>,
+}
+
+/// A block of the map that the `IncrementalQpos` holds no elements of; `MapSlots` knows
+/// it stays so until the map path adds the block (any other path clears the table).
+const NOT_HELD: u32 = u32::MAX - 1;
+/// A block of the map not looked up yet.
+const NOT_SEEN: u32 = u32::MAX;
 
 /// How long the parts of `IncrementalQpos::update_from_map_and_fuse` took: the segment
 /// update (reading the surface included) and fusion, which overlap, and the whole.
@@ -352,6 +374,8 @@ pub struct IncrementalQpos {
     gate: f64,
     blocks: Vec<BlockElements>,
     block_index: FxHashMap<BlockKey, u32>,
+    /// `block_index` by the slots of the map the updates come from.
+    by_map_slot: MapSlots,
     /// Indexed by segment id; a segment exists while it has elements.
     segments: Vec<Segment>,
     live: usize,
@@ -532,6 +556,7 @@ impl IncrementalQpos {
             gate,
             blocks: vec![BlockElements::new([i32::MIN; 3])],
             block_index: FxHashMap::default(),
+            by_map_slot: MapSlots::default(),
             segments: Vec::new(),
             live: 0,
             elements: 0,
@@ -883,7 +908,18 @@ impl IncrementalQpos {
     /// not needed, so it may change meanwhile (e.g. take a key-frame's labels, which the
     /// segments do not depend on).
     pub fn update_from_surface(&mut self, surface: &MapSurface) -> Result<SegmentChanges> {
-        self.apply(&surface.blocks, &surface.regions)
+        if self.by_map_slot.map != surface.map {
+            self.by_map_slot = MapSlots { map: surface.map, slot: Vec::new() };
+        }
+        let (blocks, mut table) = (&surface.blocks, std::mem::take(&mut self.by_map_slot.slot));
+        let found = (0..blocks.len())
+            .filter_map(|p| {
+                let listed = !blocks.points(p).is_empty();
+                self.slot_by_map_slot(&mut table, surface.map_slots[p], blocks.key(p), listed).map(|b| (b, p))
+            })
+            .collect();
+        self.by_map_slot.slot = table;
+        self.apply(blocks, &surface.regions, found)
     }
 
     /// Applies a map update: `blocks` are the blocks that changed, and `voxels` (with
@@ -951,13 +987,53 @@ impl IncrementalQpos {
             start = end;
         }
         let incoming = BlockSurfaces::from_parts(sorted_blocks, ends, points);
-        self.apply(&incoming, &vec![ALL_VOXELS; incoming.len()])
+        let held = self.blocks.len();
+        let found = (0..incoming.len())
+            .filter_map(|p| self.slot_by_key(incoming.key(p), !incoming.points(p).is_empty()).map(|b| (b, p)))
+            .collect();
+        if self.blocks.len() != held {
+            self.by_map_slot = MapSlots::default(); // its NOT_HELD entries may be wrong now
+        }
+        self.apply(&incoming, &vec![ALL_VOXELS; incoming.len()], found)
+    }
+
+    /// The slot of block `key`, if it holds elements; a block listing its first elements
+    /// (`listed`) gets one.
+    fn slot_by_key(&mut self, key: BlockKey, listed: bool) -> Option<u32> {
+        if listed {
+            Some(self.block_slot(key))
+        } else {
+            self.block_index.get(&key).copied()
+        }
+    }
+
+    /// `slot_by_key` of the block at slot `m` of the map whose `MapSlots::slot` is `table`.
+    fn slot_by_map_slot(&mut self, table: &mut Vec<u32>, m: u32, key: BlockKey, listed: bool) -> Option<u32> {
+        let m = m as usize;
+        if table.len() <= m {
+            table.resize(m + 1, NOT_SEEN);
+        }
+        match table[m] {
+            NOT_HELD if !listed => None,
+            b if b < NOT_HELD => Some(b),
+            _ => {
+                let b = self.slot_by_key(key, listed);
+                table[m] = b.unwrap_or(NOT_HELD);
+                b
+            }
+        }
     }
 
     /// `update` with its input checked and by block: every changed block (ascending keys,
     /// each once) with all of its surface voxels now among those its `regions` mask
-    /// selects, in voxel order.
-    fn apply(&mut self, incoming: &BlockSurfaces, regions: &[VoxelMask]) -> Result<SegmentChanges> {
+    /// selects, in voxel order; `found` holds the slot of each of those blocks that has one
+    /// (slot, position in `incoming`).
+    fn apply(
+        &mut self,
+        incoming: &BlockSurfaces,
+        regions: &[VoxelMask],
+        found: Vec<(u32, usize)>,
+    ) -> Result<SegmentChanges> {
         // Statistics of every segment as it was before this update first touched it.
         let mut before = Touched::default();
         let touch = |before: &mut Touched, segments: &[Segment], id: u32| before.touch(segments, id);
@@ -966,13 +1042,7 @@ impl IncrementalQpos {
         //    voxels. Every changed block updates its own elements, in parallel, and sums
         //    what that does to each of its segments; the sums are then applied to the
         //    segments one block after the other.
-        // Each block's position in `incoming`, if it is there (by block slot); a block
-        // with its first elements gets a slot.
-        let mut found: Vec<(u32, usize)> = Vec::with_capacity(incoming.len());
-        for (p, (key, list)) in incoming.iter().enumerate() {
-            let b = if list.is_empty() { self.block_index.get(&key).copied() } else { Some(self.block_slot(key)) };
-            found.extend(b.map(|b| (b, p)));
-        }
+        // Each block's position in `incoming`, if it is there (by block slot).
         let mut at = vec![usize::MAX; self.blocks.len()];
         for (b, p) in found {
             at[b as usize] = p;
@@ -1389,6 +1459,71 @@ mod tests {
         }
         assert!(partial > 100 && region.segment_count() > 20, "{partial} blocks read in part");
         assert_eq!(region.assignments(true), whole.assignments(true));
+    }
+
+    #[test]
+    fn updates_from_two_maps_and_from_lists_in_turn_equal_updates_from_lists() {
+        // Updates from a map find their blocks by the map's slots: another map (the same
+        // keys at other slots), and blocks that `update` adds in between, must not mislead
+        // them. `lists` takes every update through `update`, which looks blocks up by key.
+        use crate::map::MapConfig;
+        use crate::synthetic::{render, trajectory, Scene, SceneConfig};
+        let scene = Scene::generate(5, &SceneConfig::default());
+        let k = crate::camera::Intrinsics::scannet_like(80, 60);
+        let cfg = QposConfig { expected_size: 20.0, ..Default::default() };
+        let (mut q, mut lists) =
+            (IncrementalQpos::new(cfg.clone(), 9.0).unwrap(), IncrementalQpos::new(cfg, 9.0).unwrap());
+        let follow = |q: &mut IncrementalQpos, lists: &mut IncrementalQpos, map: &VoxelMap, since: u64| {
+            let ring = map.changed_blocks_and_neighbours(since);
+            let s = map.surface_in(1.0, &ring);
+            let want = lists.update(&ring, &s.voxels, &s.centers, &s.normals).unwrap();
+            assert_eq!(q.update_from_map(map, since, 1.0).unwrap(), want);
+        };
+        let see = |map: &mut VoxelMap, pose: &crate::camera::Pose| {
+            let r = render::render(&scene, &k, pose);
+            map.integrate(&r.depth, None, &k, pose).unwrap();
+        };
+        let poses: Vec<_> = trajectory::walk(&scene, 40, &Default::default()).into_iter().step_by(4).collect();
+        // Map a follows the walk forwards, key-frame by key-frame.
+        let mut a = VoxelMap::new(MapConfig::default()).unwrap();
+        for pose in &poses[..5] {
+            let since = a.revision();
+            see(&mut a, pose);
+            follow(&mut q, &mut lists, &a, since);
+        }
+        // Map b sees the walk backwards, so its slots hold other blocks; all of it at once,
+        // as the elements outside a change must be the map's surface.
+        let mut b = VoxelMap::new(MapConfig::default()).unwrap();
+        poses.iter().rev().for_each(|pose| see(&mut b, pose));
+        let slots = |m: &VoxelMap| m.changed_region_slots(0).iter().take(20).map(|r| r.0).collect::<Vec<_>>();
+        assert_ne!(slots(&a), slots(&b), "the maps allocate blocks in the same order");
+        follow(&mut q, &mut lists, &b, 0);
+        // A block of b without surface, which the last update listed empty: `update` gives
+        // it elements, and the next update from b, where it is empty again, removes them.
+        let since = b.revision();
+        see(&mut b, &poses[0]);
+        let again = MapSurface::read(&b, since, 1.0).unwrap();
+        let (empty, _) = (again.blocks.iter())
+            .find(|(key, list)| list.is_empty() && !q.block_index.contains_key(key))
+            .expect("a changed block without surface");
+        let vox: Vec<Voxel> = (0..64).map(|i| VoxelMap::voxel_at(empty, i)).collect();
+        let centers: Vec<[f32; 3]> = vox.iter().map(|v| v.map(|c| c as f32 * 0.02)).collect();
+        let normals = vec![[0.0, 0.0, 1.0]; vox.len()];
+        assert_eq!(
+            q.update(&[empty], &vox, &centers, &normals).unwrap(),
+            lists.update(&[empty], &vox, &centers, &normals).unwrap()
+        );
+        assert!(q.segment_of(&vox[0]).is_some());
+        follow(&mut q, &mut lists, &b, since);
+        assert_eq!(q.segment_of(&vox[0]), None);
+        // Back to map a: all of it (the elements outside a change must be its surface),
+        // then a change.
+        follow(&mut q, &mut lists, &a, 0);
+        let since = a.revision();
+        poses[5..].iter().for_each(|pose| see(&mut a, pose));
+        follow(&mut q, &mut lists, &a, since);
+        assert!(q.segment_count() > 20);
+        assert_eq!(q.assignments(true), lists.assignments(true));
     }
 
     fn plane(xs: std::ops::Range<i64>) -> (Vec<Voxel>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
