@@ -1322,6 +1322,10 @@ impl IncrementalQpos {
                     let mut out = Vec::new();
                     let mut bordering = Vec::new();
                     let window = self.window_segments(b);
+                    // The elements are visited in storage order, scattered over the
+                    // block: its segment array and elements are requested at once first.
+                    prefetch_lines(window[13]);
+                    prefetch_lines(&self.blocks[b as usize].items);
                     for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
                         let id = e.segment;
                         distinct_segments(&Self::neighbour_ids_in(&window, e.local), id, &mut bordering);
