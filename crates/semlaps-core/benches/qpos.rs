@@ -28,8 +28,9 @@ const OFF_GRID: [f64; 3] = [0.0071, 0.0043, 0.0113];
 ///
 /// The room's floor and two of its walls lie on voxel boundaries, where the two voxels of a
 /// crossing are equally close to zero and noise picks one or the other from one key-frame
-/// to the next. A second map sees the room moved off the grid by fractions of a voxel (as
-/// a room in a real map lies); the two take turns at every step, and its times come last.
+/// to the next. A second map sees the room moved off the grid by fractions of a voxel (real
+/// planes lie anywhere between voxel centres); the two take turns at every step, and its
+/// times come last.
 fn key_frame_updates(frames: usize, key_every: usize) -> (Vec<Update>, Vec<MapSurface>, [Vec<[f64; 3]>; 2]) {
     let scene = Scene::generate(7, &SceneConfig::default());
     let k = Intrinsics::scannet_like(320, 240);
