@@ -1316,40 +1316,44 @@ impl IncrementalQpos {
             let mut keyed: Vec<(BlockKey, u32)> = blocks.iter().map(|&b| (self.blocks[b as usize].key, b)).collect();
             keyed.sort_unstable();
             let blocks: Vec<u32> = keyed.into_iter().map(|(_, b)| b).collect();
-            let moves: Vec<(u32, u16, u32, u32)> = blocks
+            // Each task fills one list of moves over a run of blocks, in block order, and
+            // reuses one scratch list (two lists per block were allocations per block).
+            let moves: Vec<Vec<(u32, u16, u32, u32)>> = blocks
                 .par_iter()
-                .flat_map_iter(|&b| {
-                    let mut out = Vec::new();
-                    let mut bordering = Vec::new();
-                    let window = self.window_segments(b);
-                    // The elements are visited in storage order, scattered over the
-                    // block: its segment array and elements are requested at once first.
-                    prefetch_lines(window[13]);
-                    prefetch_lines(&self.blocks[b as usize].items);
-                    for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
-                        let id = e.segment;
-                        distinct_segments(&Self::neighbour_ids_in(&window, e.local), id, &mut bordering);
-                        if bordering.is_empty() {
-                            continue; // interior element
-                        }
-                        let own = models[id as usize].expect("cleaned segment exists");
-                        let (p, n) = (e.pos(), e.normal());
-                        let mut best = (own.cost(&p, &n), id);
-                        for &other in &bordering {
-                            let m = models[other as usize].expect("element's segment exists");
-                            let c = m.cost(&p, &n);
-                            if c < best.0 {
-                                best = (c, other);
+                .fold(
+                    || (Vec::new(), Vec::new()),
+                    |(mut out, mut bordering), &b| {
+                        let window = self.window_segments(b);
+                        // The elements are visited in storage order, scattered over the
+                        // block: its segment array and elements are requested at once first.
+                        prefetch_lines(window[13]);
+                        prefetch_lines(&self.blocks[b as usize].items);
+                        for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
+                            let id = e.segment;
+                            distinct_segments(&Self::neighbour_ids_in(&window, e.local), id, &mut bordering);
+                            if bordering.is_empty() {
+                                continue; // interior element
+                            }
+                            let own = models[id as usize].expect("cleaned segment exists");
+                            let (p, n) = (e.pos(), e.normal());
+                            let mut best = (own.cost(&p, &n), id);
+                            for &other in &bordering {
+                                let m = models[other as usize].expect("element's segment exists");
+                                let c = m.cost(&p, &n);
+                                if c < best.0 {
+                                    best = (c, other);
+                                }
+                            }
+                            if best.1 != id {
+                                out.push((b, e.local, id, best.1));
                             }
                         }
-                        if best.1 != id {
-                            out.push((b, e.local, id, best.1));
-                        }
-                    }
-                    out
-                })
+                        (out, bordering)
+                    },
+                )
+                .map(|(out, _)| out)
                 .collect();
-            for (b, local, from, to) in moves {
+            for (b, local, from, to) in moves.into_iter().flatten() {
                 touch(&mut before, &self.segments, from);
                 touch(&mut before, &self.segments, to);
                 self.move_element(b, local, from, to);
