@@ -1318,16 +1318,21 @@ impl IncrementalQpos {
             let blocks: Vec<u32> = keyed.into_iter().map(|(_, b)| b).collect();
             // Each task fills one list of moves over a run of blocks, in block order, and
             // reuses one scratch list (two lists per block were allocations per block).
-            let moves: Vec<Vec<(u32, u16, u32, u32)>> = blocks
-                .par_iter()
+            let moves: Vec<Vec<(u32, u16, u32, u32)>> = (0..blocks.len())
+                .into_par_iter()
                 .fold(
                     || (Vec::new(), Vec::new()),
-                    |(mut out, mut bordering), &b| {
+                    |(mut out, mut bordering), i| {
+                        let b = blocks[i];
                         let window = self.window_segments(b);
                         // The elements are visited in storage order, scattered over the
                         // block: its segment array and elements are requested at once first.
                         prefetch_lines(window[13]);
                         prefetch_lines(&self.blocks[b as usize].items);
+                        if let Some(&next) = blocks.get(i + 1) {
+                            prefetch_lines(&self.blocks[next as usize].segment);
+                            prefetch_lines(&self.blocks[next as usize].items);
+                        }
                         for e in self.blocks[b as usize].items.iter().filter(|e| cleaned[e.segment as usize]) {
                             let id = e.segment;
                             distinct_segments(&Self::neighbour_ids_in(&window, e.local), id, &mut bordering);
