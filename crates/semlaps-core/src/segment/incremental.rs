@@ -30,8 +30,8 @@ use super::graph::{edge_weight, sort_edges, sort_pairs_by_weight, unit_normal};
 use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
-    prefetch_lines, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE,
-    BLOCK_VOXELS,
+    prefetch, prefetch_lines, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS,
+    BLOCK_SIDE, BLOCK_VOXELS,
 };
 use crate::{Error, Result};
 
@@ -476,6 +476,9 @@ struct Neighbourhoods {
     entries: Vec<u32>,
 }
 
+/// How many new voxels ahead `neighbourhoods` requests the segment array's line.
+const AHEAD: usize = 8;
+
 /// Marks a position in the list of new voxels (segment ids stay below it).
 const NEW_VOXEL: u32 = 1 << 31;
 
@@ -714,7 +717,12 @@ impl IncrementalQpos {
             .par_chunks(256)
             .map(|chunk| {
                 let (mut counts, mut entries) = (Vec::with_capacity(chunk.len()), Vec::with_capacity(chunk.len() * 12));
-                for &(b, l, _) in chunk {
+                for (k, &(b, l, _)) in chunk.iter().enumerate() {
+                    // The voxels come in voxel order: the line a few voxels ahead is
+                    // requested now, so that it is there when its turn comes.
+                    if let Some(&(nb, nl, _)) = chunk.get(k + AHEAD) {
+                        prefetch(&this.blocks[nb as usize].segment[nl as usize]);
+                    }
                     let ids = this.neighbour_ids(b, l);
                     let before = entries.len();
                     let mut found = 0u32;
