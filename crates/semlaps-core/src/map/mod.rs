@@ -253,6 +253,21 @@ pub(crate) fn prefetch_lines<T>(values: &[T]) {
     }
 }
 
+/// `prefetch_lines` for the `bytes` bytes at address `start`, taken without a reference:
+/// for memory another thread may hold mutably (a prefetch reads nothing into the program).
+#[inline]
+pub(crate) fn prefetch_address(start: usize, bytes: usize) {
+    for offset in (0..bytes).step_by(64) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: a prefetch never faults, whatever the address, and reads nothing.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((start + offset) as *const i8)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = offset;
+    }
+}
+
 /// Index of the pixel nearest to image coordinate `coord` (pixel centres at integers)
 /// along an axis of `size` pixels, if inside. A plain cast: `round` is a libm call here.
 /// Through i32, which is one instruction (the range is checked already; images are

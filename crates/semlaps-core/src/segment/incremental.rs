@@ -30,8 +30,8 @@ use super::graph::{edge_weight, sort_edges, sort_pairs_by_weight, unit_normal};
 use super::qpos::{merge_by_size, merge_small, QposConfig};
 use super::stats::{CostModel, SegmentStats};
 use crate::map::{
-    prefetch, prefetch_lines, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask, ALL_VOXELS,
-    BLOCK_SIDE, BLOCK_VOXELS,
+    prefetch, prefetch_address, prefetch_lines, BlockSurfaces, FuseUpdate, Fusion, SurfacePoint, VoxelMap, VoxelMask,
+    ALL_VOXELS, BLOCK_SIDE, BLOCK_VOXELS,
 };
 use crate::{Error, Result};
 
@@ -1064,6 +1064,16 @@ impl IncrementalQpos {
             .map(|(b, (blk, p))| (b as u32, p, blk))
             .collect();
         work.sort_unstable_by_key(|w| w.1);
+        // Where each block's slots and elements lie: a task requests the next block's
+        // while it updates one (the blocks are out of the caches after integration).
+        let ahead: Vec<[(usize, usize); 2]> = work
+            .iter()
+            .map(|(_, _, blk)| {
+                let bytes = |v: &[u16]| (v.as_ptr() as usize, std::mem::size_of_val(v));
+                let items = (blk.items.as_ptr() as usize, std::mem::size_of_val(blk.items.as_slice()));
+                [bytes(&blk.slot), items]
+            })
+            .collect();
         // Each task appends the results of a run of blocks to its own lists (a list per
         // block was an allocation per block), in block order.
         #[derive(Default)]
@@ -1075,8 +1085,12 @@ impl IncrementalQpos {
         }
         let parts: Vec<Applied> = work
             .into_par_iter()
+            .enumerate()
             .with_min_len(16)
-            .fold(Applied::default, |mut out, (b, p, blk)| {
+            .fold(Applied::default, |mut out, (k, (b, p, blk))| {
+                for &(start, bytes) in ahead.get(k + 1).into_iter().flatten() {
+                    prefetch_address(start, bytes);
+                }
                 let (d, n) = (out.deltas.len(), out.new.len());
                 blk.apply_surface(incoming.points(p), &regions[p], &mut out.deltas, &mut out.new);
                 out.blocks.push((b, out.deltas.len() - d, out.new.len() - n));
