@@ -1144,6 +1144,13 @@ impl IncrementalQpos {
         let mut candidates = Vec::new();
         let mut models: Vec<Option<CostModel>> = vec![None; self.segments.len()];
         for (k, &(b, local, i)) in fresh.iter().enumerate() {
+            // Where the new voxel a few ahead will be written if it joins: its slot and
+            // the end of its block's elements.
+            if let Some(&(nb, nl, _)) = fresh.get(k + AHEAD) {
+                let blk = &self.blocks[nb as usize];
+                prefetch(&blk.slot[nl as usize]);
+                prefetch_address(blk.items.as_ptr_range().end as usize, 1);
+            }
             around.segments(k, |j| placed[j as usize], &mut candidates);
             let (c, n) = (wide(&centers[i as usize]), wide(&normals[i as usize]));
             let mut best: Option<(f64, u32)> = None;
