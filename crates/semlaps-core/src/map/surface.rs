@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::mesh::argmax;
-use super::{Block, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE};
+use super::{prefetch, prefetch_lines, Block, VoxelMap, VoxelMask, ALL_VOXELS, BLOCK_SIDE};
 
 /// Surface voxels as flat arrays, one entry per voxel.
 #[derive(Clone, Debug, Default)]
@@ -142,13 +142,37 @@ impl VoxelMap {
     }
 
     fn block_surfaces_of(&self, min_weight: f32, blocks: &[(usize, &VoxelMask)]) -> BlockSurfaces {
-        let scan = |&(bi, mask): &(usize, &VoxelMask), out: &mut BlockSurfaces| {
+        let positions: Vec<usize> = (0..blocks.len()).collect();
+        let scan = |&k: &usize, out: &mut BlockSurfaces| {
+            // The blocks are out of the caches after integration: while one is scanned,
+            // the candidates' distances and weights of the next are requested, and the
+            // candidate mask of the one after.
+            if let Some(&(after, _)) = blocks.get(k + 2) {
+                prefetch(&self.blocks[after].near_surface);
+            }
+            if let Some(&(next, mask)) = blocks.get(k + 1) {
+                self.prefetch_candidates(next, mask);
+            }
+            let (bi, mask) = blocks[k];
             self.scan_block(bi, min_weight, mask, |i, v, n| {
                 out.points.push(SurfacePoint { index: i as u16, center: self.voxel_center(v), normal: n })
             });
             out.end_block(self.keys[bi]);
         };
-        gather(blocks, scan, BlockSurfaces::append)
+        gather(&positions, scan, BlockSurfaces::append)
+    }
+
+    /// Requests the distances and weights of the z-planes of block `bi` that hold a
+    /// candidate `mask` selects (a plane is one mask word, 64 voxels).
+    fn prefetch_candidates(&self, bi: usize, mask: &VoxelMask) {
+        let block = &self.blocks[bi];
+        const PLANE: usize = BLOCK_SIDE * BLOCK_SIDE;
+        for (plane, (&word, &selected)) in block.near_surface.iter().zip(mask).enumerate() {
+            if word & selected != 0 {
+                prefetch_lines(&block.tsdf[plane * PLANE..(plane + 1) * PLANE]);
+                prefetch_lines(&block.weight[plane * PLANE..(plane + 1) * PLANE]);
+            }
+        }
     }
 
     /// Calls `f(voxel index, voxel, normal)` for each surface voxel of block `bi` among
