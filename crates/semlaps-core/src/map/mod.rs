@@ -244,20 +244,15 @@ pub(crate) fn prefetch<T>(value: &T) {
 /// `prefetch` for every cache line of `values`.
 #[inline]
 pub(crate) fn prefetch_lines<T>(values: &[T]) {
-    const LINE: usize = 64;
-    let bytes = std::mem::size_of_val(values);
-    let start = values.as_ptr().cast::<u8>();
-    for offset in (0..bytes).step_by(LINE) {
-        // SAFETY: the offset lies inside `values`, so the pointer stays in its allocation.
-        prefetch(unsafe { &*start.add(offset) });
-    }
+    prefetch_address(values.as_ptr() as usize, std::mem::size_of_val(values));
 }
 
 /// `prefetch_lines` for the `bytes` bytes at address `start`, taken without a reference:
 /// for memory another thread may hold mutably (a prefetch reads nothing into the program).
 #[inline]
 pub(crate) fn prefetch_address(start: usize, bytes: usize) {
-    for offset in (0..bytes).step_by(64) {
+    const LINE: usize = 64;
+    for offset in (0..bytes).step_by(LINE) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: a prefetch never faults, whatever the address, and reads nothing.
         unsafe {

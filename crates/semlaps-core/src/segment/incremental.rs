@@ -1069,9 +1069,8 @@ impl IncrementalQpos {
         let ahead: Vec<[(usize, usize); 2]> = work
             .iter()
             .map(|(_, _, blk)| {
-                let bytes = |v: &[u16]| (v.as_ptr() as usize, std::mem::size_of_val(v));
-                let items = (blk.items.as_ptr() as usize, std::mem::size_of_val(blk.items.as_slice()));
-                [bytes(&blk.slot), items]
+                let (slot, items) = (blk.slot.as_slice(), blk.items.as_slice());
+                [(slot.as_ptr() as usize, size_of_val(slot)), (items.as_ptr() as usize, size_of_val(items))]
             })
             .collect();
         // Each task appends the results of a run of blocks to its own lists (a list per
