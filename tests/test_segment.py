@@ -30,6 +30,11 @@ def room():
     return living_room(11)
 
 
+@pytest.fixture(scope="module")
+def rooms(room):
+    return [room, *(living_room(seed) for seed in (12, 13, 14))]
+
+
 def felzenszwalb_at(args, target, truth, classes):
     """The Felzenszwalb result (k, min_size searched) with a segment count within 5 % of
     `target` and the lowest USE + OSE: the baseline at its best for that count."""
@@ -63,14 +68,16 @@ def test_qpos_segments_have_the_expected_size_and_keep_to_objects(room):
         assert seg.max() + 1 == m["segments"] == len(np.unique(seg))
 
 
-def test_qpos_against_felzenszwalb_at_equal_segment_count(room):
+def test_qpos_against_felzenszwalb_at_equal_segment_count(rooms):
     # Four living rooms, against the best Felzenszwalb setting at the same segment count.
-    # Measured (USE / OSE): QPOS 0.182 / 0.021, 0.349 / 0.044, 0.300 / 0.063, 0.206 / 0.031;
-    # Felzenszwalb 0.221 / 0.019, 0.526 / 0.043, 0.368 / 0.041, 0.301 / 0.035. QPOS has
-    # the lower USE in every room, but not the lower OSE: that differs room by room, and
-    # on the first room it flipped when 7 of 64k surface voxels changed.
+    # Measured (USE / OSE): QPOS 0.163 / 0.019, 0.337 / 0.041, 0.299 / 0.036, 0.181 / 0.024;
+    # Felzenszwalb 0.221 / 0.019, 0.525 / 0.043, 0.363 / 0.041, 0.301 / 0.035. QPOS has
+    # the lower USE in every room. The OSE differs room by room: here QPOS is lower in all
+    # four, but in six other rooms (seeds 21-26, five kinds) only in two, mean 0.025
+    # against Felzenszwalb's 0.022, and on the first room it once flipped when 7 of 64k
+    # surface voxels changed; so only the mean is held to a bound.
     q_use, q_ose, fh_use, fh_ose = [], [], [], []
-    for args, truth, classes in [room, *(living_room(seed) for seed in (12, 13, 14))]:
+    for args, truth, classes in rooms:
         q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
         fh = felzenszwalb_at(args, q["segments"], truth, classes)
         assert q["use"] < fh["use"], (q, fh)
@@ -80,17 +87,31 @@ def test_qpos_against_felzenszwalb_at_equal_segment_count(room):
     assert np.mean(q_ose) < 1.25 * np.mean(fh_ose), (q_ose, fh_ose)
 
 
+def test_repeated_clean_up_passes_improve_on_one(rooms):
+    # Measured, mean over the four rooms: one pass USE 0.259 / OSE 0.039, up to ten
+    # (the default) 0.245 / 0.030; six other rooms 0.248 / 0.027 against 0.219 / 0.025.
+    one, many = [], []
+    for args, truth, classes in rooms:
+        one.append(_core.segmentation_metrics(_core.qpos_voxels(*args, cleanup_passes=1), truth, classes))
+        many.append(_core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes))
+    for key in ("use", "ose"):
+        assert np.mean([m[key] for m in many]) < 0.97 * np.mean([m[key] for m in one]), (key, one, many)
+    # More passes than it takes to converge change nothing.
+    args = rooms[0][0]
+    assert np.array_equal(_core.qpos_voxels(*args, cleanup_passes=100), _core.qpos_voxels(*args, cleanup_passes=200))
+
+
 def test_qpos_against_the_supervoxel_baseline_at_equal_segment_count(room):
-    # Measured (living / bedroom / kitchen maps): QPOS USE 0.181 / 0.449 / 0.131 and OSE
-    # 0.019 / 0.048 / 0.013; supervoxels (Lin et al.) USE 0.178 / 0.551 / 0.159 and OSE
-    # 0.026 / 0.098 / 0.032. On this living room the supervoxels' USE is 2 % lower.
+    # Measured on this living room: QPOS USE 0.163 and OSE 0.019, supervoxels (Lin et al.)
+    # 0.187 and 0.027. Over ten rooms QPOS has the lower OSE in every one and the lower
+    # USE in eight (not in living room 12, 0.337 against 0.284, nor kitchen 24).
     args, truth, classes = room
     q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
     sv_labels = _core.supervoxel_voxels(*args, segments=int(q["segments"]))
     sv = _core.segmentation_metrics(sv_labels, truth, classes)
     assert sv["segments"] == q["segments"], "the baseline reaches the requested count exactly"
     assert q["ose"] < 0.8 * sv["ose"] and q["mismatch"] < sv["mismatch"], (q, sv)
-    assert q["use"] < 1.05 * sv["use"], (q, sv)
+    assert q["use"] < sv["use"], (q, sv)
     assert np.array_equal(sv_labels, _core.supervoxel_voxels(*args, segments=int(q["segments"])))
 
 
@@ -195,7 +216,9 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     truth = gt["instances"][idx].astype(np.uint32)
     classes = nyu40_to_scannet20(gt["labels"][idx]).astype(np.uint32)
     mi = _core.segmentation_metrics(seg, truth, classes)
-    batch = _core.qpos_voxels(vox, final["centers"][order], final["normals"][order])
+    # Against batch QPOS with the one clean-up pass an update runs. (Batch QPOS's default
+    # of up to ten passes gives 0.163 / 0.020 here, against the incremental 0.182 / 0.017.)
+    batch = _core.qpos_voxels(vox, final["centers"][order], final["normals"][order], cleanup_passes=1)
     mb = _core.segmentation_metrics(batch, truth, classes)
     assert mi["use"] <= 1.1 * mb["use"] and mi["ose"] <= 1.1 * mb["ose"], (mi, mb)
     assert 0.75 * mb["mean_size"] <= mi["mean_size"] <= 1.25 * mb["mean_size"]

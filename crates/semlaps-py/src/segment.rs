@@ -39,6 +39,7 @@ fn config(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
+    cleanup_passes: u32,
     nu: f64,
     eps: f64,
     min_size: Option<u32>,
@@ -48,12 +49,12 @@ fn config(
         "local" => MergeRule::Local,
         other => return Err(PyValueError::new_err(format!("merge_rule must be 'global' or 'local', got '{other}'"))),
     };
-    Ok(QposConfig { expected_size, merge_rule, cleanup, nu, eps, min_size })
+    Ok(QposConfig { expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size })
 }
 
 /// QPOS of a triangle mesh: a segment id (0..S-1) per vertex.
 #[pyfunction]
-#[pyo3(signature = (vertices, faces, expected_size=60.0, merge_rule="global", cleanup=true, nu=10.0, eps=1e-4, min_size=None))]
+#[pyo3(signature = (vertices, faces, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn qpos_mesh<'py>(
     py: Python<'py>,
@@ -62,11 +63,12 @@ pub fn qpos_mesh<'py>(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
+    cleanup_passes: u32,
     nu: f64,
     eps: f64,
     min_size: Option<u32>,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
-    let cfg = config(expected_size, merge_rule, cleanup, nu, eps, min_size)?;
+    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
     let (v, f) = mesh_graph(&vertices, &faces)?;
     let labels = run(py, || qpos::segment(&Graph::from_mesh(&v, &f)?, &cfg))?;
     Ok(Array1::from_vec(labels).into_pyarray(py))
@@ -74,7 +76,7 @@ pub fn qpos_mesh<'py>(
 
 /// QPOS of surface voxels (integer coordinates, centres, normals): a segment id per voxel.
 #[pyfunction]
-#[pyo3(signature = (voxels, centers, normals, expected_size=60.0, merge_rule="global", cleanup=true, nu=10.0, eps=1e-4, min_size=None, connectivity=26))]
+#[pyo3(signature = (voxels, centers, normals, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None, connectivity=26))]
 #[allow(clippy::too_many_arguments)]
 pub fn qpos_voxels<'py>(
     py: Python<'py>,
@@ -84,12 +86,13 @@ pub fn qpos_voxels<'py>(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
+    cleanup_passes: u32,
     nu: f64,
     eps: f64,
     min_size: Option<u32>,
     connectivity: u8,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
-    let cfg = config(expected_size, merge_rule, cleanup, nu, eps, min_size)?;
+    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
     let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
     let labels = run(py, || qpos::segment(&Graph::from_voxels(&vox, &c, &n, connectivity)?, &cfg))?;
     Ok(Array1::from_vec(labels).into_pyarray(py))
@@ -335,7 +338,7 @@ impl IncrementalQpos {
         eps: f64,
         min_size: Option<u32>,
     ) -> PyResult<Self> {
-        let cfg = config(expected_size, merge_rule, true, nu, eps, min_size)?;
+        let cfg = config(expected_size, merge_rule, true, 1, nu, eps, min_size)?;
         let inner = incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)?;
         Ok(IncrementalQpos { inner, table_cache: TableCache::default() })
     }
