@@ -137,6 +137,10 @@ def test_bad_inputs_are_refused():
         _core.qpos_mesh(np.full((3, 3), np.nan, np.float32), np.array([[0, 1, 2]], np.int32))
     with pytest.raises(ValueError, match="listed twice"):
         _core.qpos_voxels(np.zeros((2, 3), np.int64), v[:2], v[:2])
+    with pytest.raises(ValueError, match="cleanup_passes must be a count"):
+        _core.qpos_voxels(np.zeros((1, 3), np.int64), v[:1], v[:1], cleanup_passes=-1)
+    with pytest.raises(ValueError, match="min_size must be a count"):
+        _core.qpos_mesh(v, np.array([[0, 1, 2]], np.int32), min_size=-5)
     with pytest.raises(ValueError, match="connectivity"):
         _core.qpos_voxels(np.zeros((1, 3), np.int64), v[:1], v[:1], connectivity=8)
     assert len(_core.qpos_voxels(np.zeros((0, 3), np.int64), v[:0], v[:0])) == 0

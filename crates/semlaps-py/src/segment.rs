@@ -39,16 +39,22 @@ fn config(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
-    cleanup_passes: u32,
+    cleanup_passes: i64,
     nu: f64,
     eps: f64,
-    min_size: Option<u32>,
+    min_size: Option<i64>,
 ) -> PyResult<QposConfig> {
     let merge_rule = match merge_rule {
         "global" => MergeRule::Global,
         "local" => MergeRule::Local,
         other => return Err(PyValueError::new_err(format!("merge_rule must be 'global' or 'local', got '{other}'"))),
     };
+    // Counts arrive as Python ints: out-of-range ones get a message that names them.
+    let count = |name: &str, v: i64| {
+        u32::try_from(v).map_err(|_| PyValueError::new_err(format!("{name} must be a count (0 or more), got {v}")))
+    };
+    let cleanup_passes = count("cleanup_passes", cleanup_passes)?;
+    let min_size = min_size.map(|m| count("min_size", m)).transpose()?;
     Ok(QposConfig { expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size })
 }
 
@@ -63,10 +69,10 @@ pub fn qpos_mesh<'py>(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
-    cleanup_passes: u32,
+    cleanup_passes: i64,
     nu: f64,
     eps: f64,
-    min_size: Option<u32>,
+    min_size: Option<i64>,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
     let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
     let (v, f) = mesh_graph(&vertices, &faces)?;
@@ -86,10 +92,10 @@ pub fn qpos_voxels<'py>(
     expected_size: f64,
     merge_rule: &str,
     cleanup: bool,
-    cleanup_passes: u32,
+    cleanup_passes: i64,
     nu: f64,
     eps: f64,
-    min_size: Option<u32>,
+    min_size: Option<i64>,
     connectivity: u8,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
     let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
@@ -336,8 +342,9 @@ impl IncrementalQpos {
         gate: f64,
         nu: f64,
         eps: f64,
-        min_size: Option<u32>,
+        min_size: Option<i64>,
     ) -> PyResult<Self> {
+        // The incremental form runs one clean-up pass per update whatever `cleanup_passes` says.
         let cfg = config(expected_size, merge_rule, true, 1, nu, eps, min_size)?;
         let inner = incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)?;
         Ok(IncrementalQpos { inner, table_cache: TableCache::default() })
