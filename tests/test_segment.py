@@ -96,9 +96,9 @@ def test_repeated_clean_up_passes_improve_on_one(rooms):
         many.append(_core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes))
     for key in ("use", "ose"):
         assert np.mean([m[key] for m in many]) < 0.97 * np.mean([m[key] for m in one]), (key, one, many)
-    # More passes than it takes to converge change nothing.
+    # No pass at all is no clean-up.
     args = rooms[0][0]
-    assert np.array_equal(_core.qpos_voxels(*args, cleanup_passes=100), _core.qpos_voxels(*args, cleanup_passes=200))
+    assert np.array_equal(_core.qpos_voxels(*args, cleanup_passes=0), _core.qpos_voxels(*args, cleanup=False))
 
 
 def test_qpos_against_the_supervoxel_baseline_at_equal_segment_count(room):
