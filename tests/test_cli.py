@@ -85,6 +85,14 @@ def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):
     assert len(segs["segIndices"]) == n_vertices
     ose = float(re.search(r"OSE ([0-9.]+) %", r.stdout).group(1))
     assert ose < 1.0, r.stdout
+    # The mesh has vertex colours: QPOS weighs them unless told not to.
+    assert segs["params"]["colors"] is True
+    r = semlaps("oseg", str(mesh), "--no-color", "--out", str(tmp_path / "plain.json"))
+    assert r.returncode == 0, r.stderr
+    plain = json.loads((tmp_path / "plain.json").read_text())
+    assert plain["params"]["colors"] is False and plain["segIndices"] != segs["segIndices"]
+    gt = _core.SyntheticScene(4, "bedroom", False).gt_mesh(0.05)
+    assert plain["segIndices"] == _core.qpos_mesh(gt["vertices"], gt["faces"]).tolist()
     r = semlaps("oseg", str(mesh), "--method", "supervoxel")
     assert r.returncode == 0, r.stderr
     sv = json.loads((tmp_path / "room_vh_clean_2.supervoxel.segs.json").read_text())

@@ -14,15 +14,15 @@ from semlaps.synthetic import SyntheticSequence
 
 
 def living_room(seed: int):
-    """Surface voxels of a Kinect-noise map of a synthetic living room, with the GT
-    instance and class of each."""
+    """Surface voxels of a Kinect-noise map of a synthetic living room (QPOS's positional
+    arguments), the GT instance and class of each, and their colours."""
     seq = SyntheticSequence(seed=seed, frames=121, width=320, height=240, sensor="kinect", kind="living")
     s = integrate_sequence(seq, every=4).surface(min_weight=2.0)
     gt = seq.scene.gt_mesh()
     _, idx = cKDTree(gt["vertices"]).query(s["centers"])
     truth = gt["instances"][idx].astype(np.uint32)
     classes = nyu40_to_scannet20(gt["labels"][idx]).astype(np.uint32)
-    return (s["voxels"], s["centers"], s["normals"]), truth, classes
+    return (s["voxels"], s["centers"], s["normals"]), truth, classes, s["colors"]
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def felzenszwalb_at(args, target, truth, classes):
 
 
 def test_qpos_segments_have_the_expected_size_and_keep_to_objects(room):
-    args, truth, classes = room
+    args, truth, classes, _ = room
     for rule in ("global", "local"):
         seg = _core.qpos_voxels(*args, merge_rule=rule)
         m = _core.segmentation_metrics(seg, truth, classes)
@@ -69,29 +69,30 @@ def test_qpos_segments_have_the_expected_size_and_keep_to_objects(room):
 
 
 def test_qpos_against_felzenszwalb_at_equal_segment_count(rooms):
-    # Four living rooms, against the best Felzenszwalb setting at the same segment count.
-    # Measured (USE / OSE): QPOS 0.163 / 0.019, 0.337 / 0.041, 0.299 / 0.036, 0.181 / 0.024;
+    # Four living rooms, against the best Felzenszwalb setting at the same segment count;
+    # QPOS weighs the voxel colours too (Felzenszwalb's rule has no place for them).
+    # Measured (USE / OSE): QPOS 0.142 / 0.014, 0.334 / 0.033, 0.275 / 0.038, 0.213 / 0.023;
     # Felzenszwalb 0.221 / 0.019, 0.525 / 0.043, 0.363 / 0.041, 0.301 / 0.035. QPOS has
     # the lower USE in every room. The OSE differs room by room: here QPOS is lower in all
-    # four, but in six other rooms (seeds 21-26, five kinds) only in two, mean 0.025
-    # against Felzenszwalb's 0.022, and on the first room it once flipped when 7 of 64k
-    # surface voxels changed; so only the mean is held to a bound.
+    # four, but in six other rooms (seeds 21-26, five kinds) in four, mean 0.018 against
+    # Felzenszwalb's 0.022 (without the colours: in two, 0.025); so only the mean is held
+    # to a bound.
     q_use, q_ose, fh_use, fh_ose = [], [], [], []
-    for args, truth, classes in rooms:
-        q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
+    for args, truth, classes, colors in rooms:
+        q = _core.segmentation_metrics(_core.qpos_voxels(*args, colors=colors), truth, classes)
         fh = felzenszwalb_at(args, q["segments"], truth, classes)
         assert q["use"] < fh["use"], (q, fh)
         assert q["std_size"] < 0.5 * fh["std_size"], "QPOS segments are far more uniform in size"
         q_use.append(q["use"]), q_ose.append(q["ose"]), fh_use.append(fh["use"]), fh_ose.append(fh["ose"])
     assert np.mean(q_use) < 0.8 * np.mean(fh_use), (q_use, fh_use)
-    assert np.mean(q_ose) < 1.25 * np.mean(fh_ose), (q_ose, fh_ose)
+    assert np.mean(q_ose) < 0.9 * np.mean(fh_ose), (q_ose, fh_ose)
 
 
 def test_repeated_clean_up_passes_improve_on_one(rooms):
     # Measured, mean over the four rooms: one pass USE 0.259 / OSE 0.039, up to ten
     # (the default) 0.245 / 0.030; six other rooms 0.248 / 0.027 against 0.219 / 0.025.
     one, many = [], []
-    for args, truth, classes in rooms:
+    for args, truth, classes, _ in rooms:
         one.append(_core.segmentation_metrics(_core.qpos_voxels(*args, cleanup_passes=1), truth, classes))
         many.append(_core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes))
     for key in ("use", "ose"):
@@ -101,12 +102,36 @@ def test_repeated_clean_up_passes_improve_on_one(rooms):
     assert np.array_equal(_core.qpos_voxels(*args, cleanup_passes=0), _core.qpos_voxels(*args, cleanup=False))
 
 
+def test_colours_in_the_clean_up_lower_the_over_segmentation_error(rooms):
+    # Thin objects nearly flush with a wall (pictures, doors) differ from it more in colour
+    # than in shape. Measured, mean over the four rooms (USE / OSE): geometry alone
+    # 0.245 / 0.030, with the colours 0.241 / 0.027; six other rooms 0.219 / 0.025
+    # against 0.226 / 0.018 (OSE lower in all six).
+    plain, colored = [], []
+    for args, truth, classes, colors in rooms:
+        plain.append(_core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes))
+        colored.append(_core.segmentation_metrics(_core.qpos_voxels(*args, colors=colors), truth, classes))
+    mean = lambda ms, key: np.mean([m[key] for m in ms])  # noqa: E731
+    assert mean(colored, "ose") < 0.95 * mean(plain, "ose"), (plain, colored)
+    assert mean(colored, "use") < 1.03 * mean(plain, "use"), (plain, colored)
+    # A weight of zero is geometry alone; colours of the wrong shape are refused.
+    args, _, _, colors = rooms[0]
+    assert np.array_equal(_core.qpos_voxels(*args, colors=colors, color_weight=0.0), _core.qpos_voxels(*args))
+    with pytest.raises(ValueError, match="one row per element"):
+        _core.qpos_voxels(*args, colors=colors[:-1])
+    with pytest.raises(ValueError, match="colors must have shape"):
+        _core.qpos_voxels(*args, colors=colors[:, :2])
+    with pytest.raises(ValueError, match="color_weight"):
+        _core.qpos_voxels(*args, colors=colors, color_weight=-1.0)
+
+
 def test_qpos_against_the_supervoxel_baseline_at_equal_segment_count(room):
-    # Measured on this living room: QPOS USE 0.163 and OSE 0.019, supervoxels (Lin et al.)
-    # 0.187 and 0.027. Over ten rooms QPOS has the lower OSE in every one and the lower
-    # USE in eight (not in living room 12, 0.337 against 0.284, nor kitchen 24).
-    args, truth, classes = room
-    q = _core.segmentation_metrics(_core.qpos_voxels(*args), truth, classes)
+    # Measured on this living room: QPOS (with the colours) USE 0.142 and OSE 0.014,
+    # supervoxels (Lin et al.) 0.187 and 0.027. Over ten rooms QPOS has the lower OSE in
+    # every one and the lower USE in seven (not in living rooms 12 and 22, nor kitchen 24;
+    # without the colours in eight).
+    args, truth, classes, colors = room
+    q = _core.segmentation_metrics(_core.qpos_voxels(*args, colors=colors), truth, classes)
     sv_labels = _core.supervoxel_voxels(*args, segments=int(q["segments"]))
     sv = _core.segmentation_metrics(sv_labels, truth, classes)
     assert sv["segments"] == q["segments"], "the baseline reaches the requested count exactly"
@@ -152,7 +177,7 @@ def test_bad_inputs_are_refused():
 
 
 def test_segment_table_matches_a_recomputation(room):
-    (voxels, centers, normals), truth, classes = room
+    (voxels, centers, normals), truth, classes, _ = room
     seg = _core.qpos_voxels(voxels, centers, normals)
     colors = np.random.default_rng(1).integers(0, 256, size=(len(seg), 3), dtype=np.uint8)
     probs = np.random.default_rng(2).dirichlet(np.ones(21), size=len(seg)).astype(np.float32)

@@ -223,6 +223,8 @@ def qpos_mesh(
     nu: float = 10.0,
     eps: float = 1e-4,
     min_size: int | None = None,
+    colors: NDArray[np.uint8] | None = None,
+    color_weight: float = 0.5,
 ) -> NDArray[np.uint32]: ...
 def qpos_voxels(
     voxels: NDArray[np.int64],
@@ -236,6 +238,8 @@ def qpos_voxels(
     eps: float = 1e-4,
     min_size: int | None = None,
     connectivity: int = 26,
+    colors: NDArray[np.uint8] | None = None,
+    color_weight: float = 0.5,
 ) -> NDArray[np.uint32]: ...
 def felzenszwalb_mesh(
     vertices: NDArray[np.float32], faces: NDArray[np.int32], k: float = 0.01, min_size: int = 20

@@ -167,14 +167,17 @@ def cmd_oseg(args: argparse.Namespace) -> int:
     try:
         mesh = read_mesh(args.mesh)
         start = time.perf_counter()
-        segments = segment_mesh(mesh, args.method, args.size)
+        segments = segment_mesh(mesh, args.method, args.size, use_colors=not args.no_color)
     except (MeshError, ValueError) as e:
         raise CliError(str(e)) from e
     took = time.perf_counter() - start
     name = Path(args.mesh).name.split(".")[0]
     out = Path(args.out) if args.out else Path(args.mesh).with_name(f"{name}.{args.method}.segs.json")
     try:
-        write_segs_json(out, segments, name, {"method": args.method, "size": args.size})
+        params = {"method": args.method, "size": args.size}
+        if args.method == "qpos":
+            params["colors"] = "colors" in mesh and not args.no_color
+        write_segs_json(out, segments, name, params)
     except OSError as e:
         raise CliError(f"cannot write {out}: {e.strerror}") from e
     n = int(segments.max()) + 1 if len(segments) else 0
@@ -259,6 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--size", type=float, default=60.0, help="expected segment size in vertices (default 60)")
     p.add_argument("--out", default=None, help="segs.json to write (default: beside the mesh)")
+    p.add_argument(
+        "--no-color",
+        action="store_true",
+        help="qpos: ignore the vertex colours (by default its clean-up also weighs how well a vertex's colour "
+        "fits a segment's, when the mesh has colours)",
+    )
     p.set_defaults(func=cmd_oseg)
 
     p = sub.add_parser(

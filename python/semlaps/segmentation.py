@@ -21,7 +21,8 @@ class MeshError(ValueError):
 
 
 def read_mesh(path: str | Path) -> dict[str, np.ndarray]:
-    """vertices (N, 3) float32, faces (M, 3) int32, and `labels` / `instances` when present."""
+    """vertices (N, 3) float32, faces (M, 3) int32, and `colors` (N, 3) uint8, `labels`,
+    `instances` when present."""
     path = Path(path)
     if not path.is_file():
         raise MeshError(f"{path}: file not found")
@@ -40,14 +41,22 @@ def read_mesh(path: str | Path) -> dict[str, np.ndarray]:
         raise MeshError(f"{path}: only triangle faces are supported")
     mesh = {"vertices": vertices, "faces": faces}
     names = {p.name for p in v.properties}
+    if {"red", "green", "blue"} <= names:
+        mesh["colors"] = np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
     for key in ("label", "instance"):
         if key in names:
             mesh[key + "s"] = np.asarray(v[key]).astype(np.uint32)
     return mesh
 
 
-def segment_mesh(mesh: dict[str, np.ndarray], method: str = "qpos", size: float = 60.0, **kwargs: Any) -> np.ndarray:
+def segment_mesh(
+    mesh: dict[str, np.ndarray], method: str = "qpos", size: float = 60.0, use_colors: bool = True, **kwargs: Any
+) -> np.ndarray:
+    """Segment ids per vertex. QPOS's clean-up also weighs the vertex colours when the
+    mesh has them and `use_colors` (the baselines use geometry only)."""
     if method == "qpos":
+        if use_colors and "colors" in mesh:
+            kwargs.setdefault("colors", mesh["colors"])
         return _core.qpos_mesh(mesh["vertices"], mesh["faces"], expected_size=size, **kwargs)
     if method == "felzenszwalb":
         return _core.felzenszwalb_mesh(mesh["vertices"], mesh["faces"], min_size=max(int(size / 2), 1), **kwargs)

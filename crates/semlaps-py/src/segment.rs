@@ -35,6 +35,7 @@ fn mesh_graph(vertices: &PyReadonlyArray2<'_, f32>, faces: &PyReadonlyArray2<'_,
     Ok((v, f.rows().into_iter().map(|r| [r[0] as u32, r[1] as u32, r[2] as u32]).collect()))
 }
 
+#[allow(clippy::too_many_arguments)]
 fn config(
     expected_size: f64,
     merge_rule: &str,
@@ -42,6 +43,7 @@ fn config(
     cleanup_passes: i64,
     nu: f64,
     eps: f64,
+    color_weight: f64,
     min_size: Option<i64>,
 ) -> PyResult<QposConfig> {
     let merge_rule = match merge_rule {
@@ -55,12 +57,22 @@ fn config(
     };
     let cleanup_passes = count("cleanup_passes", cleanup_passes)?;
     let min_size = min_size.map(|m| count("min_size", m)).transpose()?;
-    Ok(QposConfig { expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size })
+    Ok(QposConfig { expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, color_weight, min_size })
 }
 
-/// QPOS of a triangle mesh: a segment id (0..S-1) per vertex.
+/// The graph with the element colours, when there are any.
+fn with_colors(graph: Graph, colors: &Option<Vec<[u8; 3]>>) -> semlaps_core::Result<Graph> {
+    match colors {
+        Some(c) => graph.with_colors(c),
+        None => Ok(graph),
+    }
+}
+
+/// QPOS of a triangle mesh: a segment id (0..S-1) per vertex. With `colors` (N, 3)
+/// uint8, the clean-up also weighs how well a vertex's colour fits a segment's mean
+/// colour (`color_weight`; 0 ignores the colours).
 #[pyfunction]
-#[pyo3(signature = (vertices, faces, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None))]
+#[pyo3(signature = (vertices, faces, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None, colors=None, color_weight=0.5))]
 #[allow(clippy::too_many_arguments)]
 pub fn qpos_mesh<'py>(
     py: Python<'py>,
@@ -73,16 +85,23 @@ pub fn qpos_mesh<'py>(
     nu: f64,
     eps: f64,
     min_size: Option<i64>,
+    colors: Option<PyReadonlyArray2<'py, u8>>,
+    color_weight: f64,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
-    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
+    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, color_weight, min_size)?;
     let (v, f) = mesh_graph(&vertices, &faces)?;
-    let labels = run(py, || qpos::segment(&Graph::from_mesh(&v, &f)?, &cfg))?;
+    let colors = colors.map(|c| rows3::<u8, u8>(&c, "colors")).transpose()?;
+    let labels = run(py, || {
+        let graph = Graph::from_mesh(&v, &f)?;
+        qpos::segment(&with_colors(graph, &colors)?, &cfg)
+    })?;
     Ok(Array1::from_vec(labels).into_pyarray(py))
 }
 
 /// QPOS of surface voxels (integer coordinates, centres, normals): a segment id per voxel.
+/// `colors` and `color_weight` as for `qpos_mesh`.
 #[pyfunction]
-#[pyo3(signature = (voxels, centers, normals, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None, connectivity=26))]
+#[pyo3(signature = (voxels, centers, normals, expected_size=60.0, merge_rule="global", cleanup=true, cleanup_passes=10, nu=10.0, eps=1e-4, min_size=None, connectivity=26, colors=None, color_weight=0.5))]
 #[allow(clippy::too_many_arguments)]
 pub fn qpos_voxels<'py>(
     py: Python<'py>,
@@ -97,10 +116,16 @@ pub fn qpos_voxels<'py>(
     eps: f64,
     min_size: Option<i64>,
     connectivity: u8,
+    colors: Option<PyReadonlyArray2<'py, u8>>,
+    color_weight: f64,
 ) -> PyResult<Bound<'py, PyArray1<u32>>> {
-    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, min_size)?;
+    let cfg = config(expected_size, merge_rule, cleanup, cleanup_passes, nu, eps, color_weight, min_size)?;
     let (vox, c, n) = voxel_inputs(&voxels, &centers, &normals)?;
-    let labels = run(py, || qpos::segment(&Graph::from_voxels(&vox, &c, &n, connectivity)?, &cfg))?;
+    let colors = colors.map(|c| rows3::<u8, u8>(&c, "colors")).transpose()?;
+    let labels = run(py, || {
+        let graph = Graph::from_voxels(&vox, &c, &n, connectivity)?;
+        qpos::segment(&with_colors(graph, &colors)?, &cfg)
+    })?;
     Ok(Array1::from_vec(labels).into_pyarray(py))
 }
 
@@ -345,7 +370,7 @@ impl IncrementalQpos {
         min_size: Option<i64>,
     ) -> PyResult<Self> {
         // The incremental form runs one clean-up pass per update whatever `cleanup_passes` says.
-        let cfg = config(expected_size, merge_rule, true, 1, nu, eps, min_size)?;
+        let cfg = config(expected_size, merge_rule, true, 1, nu, eps, 0.0, min_size)?;
         let inner = incremental::IncrementalQpos::new(cfg, gate).map_err(crate::to_py_err)?;
         Ok(IncrementalQpos { inner, table_cache: TableCache::default() })
     }

@@ -112,9 +112,9 @@ def mesh_recipe_segments(dataset: Dataset, config: MapperConfig, k: int, radius:
         mapper.step(dataset[i])
     vertices = np.ascontiguousarray(mesh["vertices"], np.float32)
     faces = np.ascontiguousarray(mesh["faces"], np.int32)
-    segments = _core.qpos_mesh(vertices, faces, expected_size=config.segment_size)
-    fused = mapper.map.transfer_labels(vertices, radius=radius)
     colors = np.ascontiguousarray(mesh["colors"], np.uint8)
+    segments = _core.qpos_mesh(vertices, faces, expected_size=config.segment_size, colors=colors)
+    fused = mapper.map.transfer_labels(vertices, radius=radius)
     table = _core.segment_table_mesh(vertices, faces, colors, segments, probs=fused["probs"], k=k)
     truth = nyu40_to_scannet20(mesh["labels"]).astype(np.int64)
     return {

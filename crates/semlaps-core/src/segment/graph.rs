@@ -13,6 +13,8 @@ pub struct Graph {
     pub normals: Vec<[f64; 3]>,
     /// (i, j, weight) with i < j, each pair once.
     pub edges: Vec<(u32, u32, f64)>,
+    /// RGB of each element in [0, 1], or empty: only QPOS's clean-up reads them.
+    pub colors: Vec<[f64; 3]>,
 }
 
 /// Sorts `items` as `sort_unstable` does: first into buckets by the leading bits of the
@@ -154,7 +156,20 @@ impl Graph {
                 (i, j, edge_weight(&positions[a], &normals[a], &positions[b], &normals[b]))
             })
             .collect();
-        Graph { positions, normals, edges }
+        Graph { positions, normals, edges, colors: Vec::new() }
+    }
+
+    /// The same graph with a colour (RGB, 0-255) for every element.
+    pub fn with_colors(mut self, colors: &[[u8; 3]]) -> Result<Graph> {
+        if colors.len() != self.len() {
+            return Err(Error::invalid(format!(
+                "colors must have one row per element: {} for {}",
+                colors.len(),
+                self.len()
+            )));
+        }
+        self.colors = colors.iter().map(|c| c.map(|v| v as f64 / 255.0)).collect();
+        Ok(self)
     }
 
     /// Surface voxels (integer coordinates, centres, normals): edges between voxels sharing
@@ -268,7 +283,7 @@ mod tests {
     fn sorted_edges_order_by_weight_then_endpoints() {
         // Many ties (zero, one, repeated values) and edges listed in no particular order.
         let weights = [0.0, 1.0, 0.25, 0.0, 1e-9, 0.25, 2.0, 1.0, 0.0];
-        let mut g = Graph { positions: vec![[0.0; 3]; 40], normals: vec![[0.0; 3]; 40], edges: Vec::new() };
+        let mut g = Graph { positions: vec![[0.0; 3]; 40], normals: vec![[0.0; 3]; 40], ..Default::default() };
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
         for _ in 0..300 {
             let (i, j) = (rng.random_range(0..39u32), rng.random_range(0..40u32));
