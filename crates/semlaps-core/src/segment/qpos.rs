@@ -19,8 +19,9 @@
 //!    and the mean OSE by 0.2-1.0 percentage points against one.
 //!    When the graph has colours, the cost adds `color_weight` |c_i - c_l|^2 / 0.1^2 (RGB
 //!    in [0, 1], c_l the segment's mean colour; not in the paper): a picture or a door
-//!    nearly flush with a wall differs from it more in colour than in shape. On ten
-//!    synthetic rooms the mean OSE fell from 2.67 % to 2.14 % at about the same USE.
+//!    nearly flush with a wall differs from it more in colour than in shape. Over twelve
+//!    element orders of ten synthetic rooms the mean OSE fell from 2.56 % to 2.34 % at
+//!    about the same USE.
 //! 3. Segments smaller than `min_size` merge into a neighbour across their cheapest edge.
 //!
 //! Deterministic for a given graph and configuration.
