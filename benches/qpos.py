@@ -111,6 +111,8 @@ def main() -> None:
     for rule in ("global", "local"):
         seg, ms = timed(lambda rule=rule: _core.qpos_mesh(v, f, merge_rule=rule))
         row(f"QPOS {rule}", ms, _core.segmentation_metrics(seg, truth, classes))
+    seg, ms = timed(lambda: _core.qpos_mesh(v, f, colors=gt["colors"]))
+    row("QPOS global, with colours", ms, _core.segmentation_metrics(seg, truth, classes))
     seg, ms = timed(lambda: _core.felzenszwalb_mesh(v, f, k=0.01, min_size=30))
     row("Felzenszwalb k=0.01 min 30", ms, _core.segmentation_metrics(seg, truth, classes))
     count = int(_core.qpos_mesh(v, f).max()) + 1
@@ -137,6 +139,8 @@ def main() -> None:
     for rule in ("global", "local"):
         seg, ms = timed(lambda rule=rule: _core.qpos_voxels(*voxels, merge_rule=rule))
         row(f"QPOS {rule}", ms, _core.segmentation_metrics(seg, truth, classes))
+    seg, ms = timed(lambda: _core.qpos_voxels(*voxels, colors=s["colors"]))
+    row("QPOS global, with colours", ms, _core.segmentation_metrics(seg, truth, classes))
     seg, ms = timed(lambda: _core.felzenszwalb_voxels(*voxels, k=1e-4, min_size=15))
     row("Felzenszwalb k=1e-4 min 15", ms, _core.segmentation_metrics(seg, truth, classes))
     count = int(_core.qpos_voxels(*voxels).max()) + 1
