@@ -22,13 +22,6 @@ def segment_colours(ids: np.ndarray) -> np.ndarray:
     return np.stack([(h >> np.uint64(s)) & np.uint64(255) for s in (16, 8, 0)], axis=1).astype(np.uint8)
 
 
-def _colour_mesh(path: Path) -> np.ndarray:
-    from plyfile import PlyData
-
-    v = PlyData.read(str(path))["vertex"]
-    return np.stack([v["red"], v["green"], v["blue"]], axis=1)
-
-
 def log_run(run: Path, dataset: Dataset | None = None, every: int = 1, save: Path | None = None) -> dict[str, Any]:
     """Logs the run folder `run` (and `dataset`'s every `every`-th frame) to a viewer it
     spawns, or to the file `save` (.rrd). Returns counts of what was logged."""
@@ -52,7 +45,7 @@ def log_run(run: Path, dataset: Dataset | None = None, every: int = 1, save: Pat
 
     log_mesh("world/map/labels", colorize(labels))
     if (run / "mesh_rgb.ply").is_file():
-        log_mesh("world/map/colour", _colour_mesh(run / "mesh_rgb.ply"))
+        log_mesh("world/map/colour", read_mesh(run / "mesh_rgb.ply")["colors"])
     logged["vertices"] = len(mesh["vertices"])
     if (run / "segments.npz").is_file():
         voxel_size = float(yaml.safe_load((run / "config.yaml").read_text()).get("voxel_size", 0.02))

@@ -36,20 +36,12 @@ def ground_truth_mesh(dataset: Dataset) -> dict[str, np.ndarray]:
     found = sorted(Path(root).glob("*_vh_clean_2.labels.ply")) if root is not None else []
     if not found:
         raise DatasetError(f"{dataset.name}: no ground-truth mesh (*_vh_clean_2.labels.ply) to label segments with")
-    from plyfile import PlyData
-
     from ..segmentation import read_mesh
 
     mesh = read_mesh(found[0])
     if "labels" not in mesh:
         raise DatasetError(f"{found[0]}: the mesh has no per-vertex 'label' property")
-    v = PlyData.read(str(found[0]))["vertex"]
-    names = {p.name for p in v.properties}
-    mesh["colors"] = (
-        np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
-        if {"red", "green", "blue"} <= names
-        else np.zeros((len(mesh["vertices"]), 3), np.uint8)
-    )
+    mesh.setdefault("colors", np.zeros((len(mesh["vertices"]), 3), np.uint8))
     return mesh
 
 

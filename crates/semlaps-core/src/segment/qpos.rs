@@ -150,7 +150,7 @@ fn stats_of(graph: &Graph, labels: &[u32]) -> Vec<SegmentStats> {
 
 /// Colour differences of this size (RGB in [0, 1]) cost as much, at `color_weight` 1, as
 /// a position one standard deviation off the segment's spread.
-pub const COLOR_SCALE: f64 = 0.1;
+const COLOR_SCALE: f64 = 0.1;
 
 /// Sums of the element colours of each segment (empty when the graph has none), so that
 /// the clean-up can weigh how well an element's colour fits a segment's mean colour.
