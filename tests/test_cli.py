@@ -102,3 +102,24 @@ def test_oseg_segments_a_labelled_ply_and_scores_it(tmp_path):
     (tmp_path / "bad.ply").write_text("not a ply")
     r = semlaps("oseg", str(tmp_path / "bad.ply"))
     assert r.returncode == 1 and "not a readable triangle mesh" in r.stderr
+
+
+def test_mesh_colours_of_other_types_are_read_as_8_bit(tmp_path):
+    from plyfile import PlyData, PlyElement
+
+    from semlaps.segmentation import read_mesh
+
+    faces = np.array([([0, 1, 2],)], dtype=[("vertex_indices", "i4", (3,))])
+    for dtype, values, want in (
+        ("f4", [0.0, 0.5, 1.0], [0, 128, 255]),  # 0-1 floats
+        ("f4", [0.0, 127.6, 300.0], [0, 128, 255]),  # 0-255 floats, one beyond
+        ("u2", [0, 200, 1000], [0, 200, 255]),  # wide integers clipped, not wrapped
+    ):
+        vertex = np.array(
+            [(float(i), 0.0, 0.0, values[i], values[i], values[i]) for i in range(3)],
+            dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", dtype), ("green", dtype), ("blue", dtype)],
+        )
+        path = tmp_path / f"{dtype}-{values[2]}.ply"
+        PlyData([PlyElement.describe(vertex, "vertex"), PlyElement.describe(faces, "face")]).write(str(path))
+        colors = read_mesh(path)["colors"]
+        assert colors.dtype == np.uint8 and colors[:, 0].tolist() == want, (dtype, colors)

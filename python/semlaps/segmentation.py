@@ -42,11 +42,20 @@ def read_mesh(path: str | Path) -> dict[str, np.ndarray]:
     mesh = {"vertices": vertices, "faces": faces}
     names = {p.name for p in v.properties}
     if {"red", "green", "blue"} <= names:
-        mesh["colors"] = np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
+        mesh["colors"] = rgb8(np.stack([v["red"], v["green"], v["blue"]], axis=1))
     for key in ("label", "instance"):
         if key in names:
             mesh[key + "s"] = np.asarray(v[key]).astype(np.uint32)
     return mesh
+
+
+def rgb8(colors: np.ndarray) -> np.ndarray:
+    """Vertex colours as 8-bit RGB: float colours of at most 1 are taken as 0-1, others as
+    0-255; values beyond the range are clipped (a plain cast would wrap or truncate them)."""
+    c = colors.astype(np.float64)
+    if np.issubdtype(colors.dtype, np.floating) and len(c) and np.nanmax(c) <= 1.0:
+        c = c * 255.0
+    return np.clip(np.nan_to_num(np.round(c)), 0, 255).astype(np.uint8)
 
 
 def segment_mesh(
