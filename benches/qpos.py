@@ -7,8 +7,11 @@ frame with key-frames every 10th.
 With `--cadence`, also how incremental QPOS compares with batch QPOS on the final map
 when it updates every frame, every 5th or every 10th (every frame integrated; a few
 minutes): segments, the largest segment, and USE and OSE as ratios to batch.
+With `--rooms`, incremental against batch QPOS on the final maps of 30 rooms (the ten the
+incremental form was tuned on, and twenty more): single rooms move by up to a few points
+of USE with the order in which equal edge weights merge, so only means say much.
 
-    python benches/qpos.py [--cadence]      (after `maturin develop --release`)
+    python benches/qpos.py [--cadence] [--rooms]      (after `maturin develop --release`)
 """
 
 from __future__ import annotations
@@ -91,6 +94,54 @@ def cadence() -> None:
         print(line)
 
 
+# The rooms incremental QPOS was tuned on (the tests' living rooms and one of each other
+# kind), and twenty it was not: seeds 31-50, the five kinds in turn.
+TUNED_ROOMS = tuple((s, "living") for s in (11, 12, 13, 14, 21, 22)) + (
+    (23, "bedroom"),
+    (24, "kitchen"),
+    (25, "office"),
+    (26, "bathroom"),
+)
+KINDS = ("living", "bedroom", "kitchen", "office", "bathroom")
+HELD_OUT_ROOMS = tuple((s, KINDS[(s - 31) % 5]) for s in range(31, 51))
+
+
+def rooms() -> None:
+    """Incremental QPOS (updated on every 4th of 121 frames, as the tests map a room)
+    against batch QPOS (defaults) on each final map: USE and OSE, their means over the
+    rooms, and the median of the per-room ratios."""
+    print("\nincremental against batch QPOS on the final map (121 frames at 320x240, update on every 4th)")
+    print(f"{'room':14s} {'inc USE%':>8s} {'OSE%':>6s} | {'batch USE%':>10s} {'OSE%':>6s}")
+    for name, group in (("tuned on", TUNED_ROOMS), ("held out", HELD_OUT_ROOMS)):
+        res = []
+        for seed, kind in group:
+            seq = SyntheticSequence(seed=seed, frames=121, width=320, height=240, sensor="kinect", kind=kind)
+            vmap, inc = _core.VoxelMap(), _core.IncrementalQpos()
+            for i in range(0, len(seq), 4):
+                fr = seq[i]
+                rev = vmap.revision
+                vmap.integrate(fr.depth, fr.intrinsics, fr.pose, fr.color)
+                inc.update_map(vmap, rev, min_weight=2.0)
+            s, truth, classes = surface_truth(vmap, seq)
+            order = np.lexsort(s["voxels"].T[::-1])
+            _, seg = inc.assignments()
+            mi = _core.segmentation_metrics(seg, truth[order], classes[order])
+            mb = _core.segmentation_metrics(_core.qpos_voxels(s["voxels"], s["centers"], s["normals"]), truth, classes)
+            res.append([mi["use"], mi["ose"], mb["use"], mb["ose"]])
+            print(
+                f"{kind + ' ' + str(seed):14s} {100 * mi['use']:8.1f} {100 * mi['ose']:6.2f} | "
+                f"{100 * mb['use']:10.1f} {100 * mb['ose']:6.2f}"
+            )
+        r = 100 * np.array(res)
+        mean = r.mean(axis=0)
+        ratio = np.median(r[:, :2] / r[:, 2:], axis=0)
+        print(
+            f"{name} ({len(r)} rooms): mean incremental {mean[0]:.1f} / {mean[1]:.2f}, batch {mean[2]:.1f} / "
+            f"{mean[3]:.2f}; ratio of the means USE {mean[0] / mean[2]:.3f} OSE {mean[1] / mean[3]:.3f}, "
+            f"median per-room ratio USE {ratio[0]:.3f} OSE {ratio[1]:.3f}"
+        )
+
+
 def largest(segments: np.ndarray) -> int:
     """Elements of the largest segment."""
     return int(np.unique(segments, return_counts=True)[1].max())
@@ -100,6 +151,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--cadence", action="store_true", help="also compare incremental with batch QPOS by update cadence"
+    )
+    parser.add_argument(
+        "--rooms", action="store_true", help="also compare incremental with batch QPOS over 30 rooms (a minute)"
     )
     args = parser.parse_args()
     header = f"{'':34s} {'ms':>8s} {'segs':>7s} {'mean':>6s} {'std':>6s} {'USE%':>6s} {'OSE%':>6s}"
@@ -156,6 +210,8 @@ def main() -> None:
     in_sequence()
     if args.cadence:
         cadence()
+    if args.rooms:
+        rooms()
 
 
 def in_sequence(seed: int = 7, frames: int = 300, key_every: int = 10) -> None:

@@ -252,9 +252,10 @@ def test_incremental_qpos_follows_the_map_with_stable_ids_and_exact_change_lists
     truth = gt["instances"][idx].astype(np.uint32)
     classes = nyu40_to_scannet20(gt["labels"][idx]).astype(np.uint32)
     mi = _core.segmentation_metrics(seg, truth, classes)
-    # Against batch QPOS with the one clean-up pass an update runs. (Batch QPOS's default
-    # of up to ten passes gives 0.163 / 0.020 here, against the incremental 0.182 / 0.017.)
-    batch = _core.qpos_voxels(vox, final["centers"][order], final["normals"][order], cleanup_passes=1)
+    # Against batch QPOS with its defaults (up to ten clean-up passes, where an update
+    # runs one): 0.163 / 0.020 here, against the incremental 0.166 / 0.016. (`python
+    # benches/qpos.py --rooms` compares the two over 30 rooms.)
+    batch = _core.qpos_voxels(vox, final["centers"][order], final["normals"][order])
     mb = _core.segmentation_metrics(batch, truth, classes)
     assert mi["use"] <= 1.1 * mb["use"] and mi["ose"] <= 1.1 * mb["ose"], (mi, mb)
     assert 0.75 * mb["mean_size"] <= mi["mean_size"] <= 1.25 * mb["mean_size"]
