@@ -246,10 +246,11 @@ struct Segment {
 
 /// A segment's size, centroid and normal when the boundary clean-up last ran on it.
 ///
-/// A touched segment that still has that shape is not cleaned again: its cost model, and
-/// so the choice of each of its elements, is as before. Most touches on a key-frame are
-/// of that kind: surface voxels in view swap for the other voxel of their crossing as
-/// frames average in, which leaves a segment where it was. (Over 30 synthetic rooms,
+/// A touched segment that still has that shape is not cleaned again: its cost model is
+/// nearly as before, and so are the choices its elements would make. (A bordering segment
+/// that did change is cleaned itself, and its elements may still move into this one.)
+/// Most touches on a key-frame are of that kind: surface voxels in view swap for the
+/// other voxel of their crossing as frames average in, which leaves a segment where it was. (Over 30 synthetic rooms,
 /// skipping them moved the incremental USE / OSE from 32.7 / 3.55 to 33.1 / 3.28 %.)
 #[derive(Clone, Copy, Debug)]
 struct Settled {
